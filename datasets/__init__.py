@@ -1,0 +1,1 @@
+"""Synthetic rigs (seed twins) and the bundled default dataset."""

@@ -1,0 +1,24 @@
+"""The one error type that the CLI turns into exit code 2 and a single line."""
+
+from __future__ import annotations
+
+
+class InputError(Exception):
+    """Bad input: names the file, the field (or line) and what was expected.
+
+    ``str(err)`` is the one line the user sees, e.g.
+    ``robot.csv: line 7, column qw: expected a number, got 'abc'``.
+    """
+
+    def __init__(self, file: str, field: str, expected: str, got: object = None):
+        self.file = str(file)
+        self.field = str(field)
+        self.expected = str(expected)
+        self.got = got
+        msg = f"{self.file}: {self.field}: expected {self.expected}"
+        if got is not None:
+            text = repr(got) if isinstance(got, str) else str(got)
+            if len(text) > 80:
+                text = text[:77] + "..."
+            msg += f", got {text}"
+        super().__init__(msg)

@@ -1,0 +1,1 @@
+"""Factors of the factorcal graph: pure residual functions with analytic Jacobians."""
