@@ -1,0 +1,446 @@
+"""Simulated rigs, each the twin of a seed setup, written in ``factorcal-dataset/1``.
+
+Every rig draws its truth and its measurements from ``np.random.default_rng(seed)`` and writes a
+dataset (mm, quaternions ``qw,qx,qy,qz``) plus ``truth.yaml``. Noise follows the seeds' hardware:
+optical tracker 0.09 mm (FusionTrack 500, seed 002), robot 0.05 mm (KUKA LWR, seed 002),
+ultrasound ~0.5 px, checkerboard corners ~0.3 px. Stream noise is drawn exactly as the format
+states it: ``T_measured = T_true * Exp(delta)``, ``delta ~ N(0, diag(sigma))``.
+
+Rigs:
+    bxp                seed 004: robot-held probe, cross-wire fixed in the base, no tracker.
+    crosswire_tracked  seed 002: tracked probe, tracked phantom with a cross-wire at a CAD point.
+    zphantom_tracked   seed 002: tracked probe, tracked Z phantom (three N layers 10 mm apart).
+    handeye            seed 004: eye-in-hand camera, 8x6 board of 25 mm, unknown intrinsics.
+    dual_robot         seed 003: a camera on each robot, one shared board, T_base1_base2 unknown.
+    tracker_robot      seed 002: tracker to robot from tracked marker poses (AX = YB).
+"""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import cv2
+import numpy as np
+import yaml
+from scipy.spatial.transform import Rotation
+
+from factorcal.lie import compose, inverse, pose_exp, to_matrix
+
+MM = 1e-3
+TRACKER_SIGMA = {"translation": 0.09, "rotation_deg": 0.05}  # mm, deg
+ROBOT_SIGMA = {"translation": 0.05, "rotation_deg": 0.01}
+US_SIGMA_PX = 0.5
+CORNER_SIGMA_PX = 0.3
+US_SIZE = (640, 480)  # seed 002's frame grabber
+US_SPACING_MM = (0.095, 0.105)
+#: Out-of-plane offset of a point fiducial that is still seen (beam thickness), 1 sigma, mm.
+US_SIGMA_ELEVATION_MM = 0.5
+CAMERA_SIZE = (640, 480)
+
+
+def _rot(rng, max_deg):
+    """A random rotation of angle uniform in [0, max_deg] about a random axis."""
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    return Rotation.from_rotvec(axis * np.radians(rng.uniform(0, max_deg))).as_matrix()
+
+
+def _quat_wxyz(R):
+    q = Rotation.from_matrix(R).as_quat()
+    return np.array([q[3], q[0], q[1], q[2]])
+
+
+class RigWriter:
+    """Collects a rig's frames, streams, sensors, targets and observations (SI), then writes."""
+
+    def __init__(self, name: str, seed: int, rng):
+        self.name, self.seed, self.rng = name, seed, rng
+        self.transforms, self.sensors, self.targets, self.observations = [], {}, {}, []
+        self.files: dict[str, tuple[list, list]] = {}
+        self.truth = {"transforms": {}, "pixel_spacing": {}, "intrinsics": {}, "points": {}}
+
+    def stream(self, parent, child, file, t, R, p, sigma):
+        delta = np.concatenate(
+            [
+                self.rng.normal(size=(len(t), 3)) * np.radians(sigma["rotation_deg"]),
+                self.rng.normal(size=(len(t), 3)) * sigma["translation"] * MM,
+            ],
+            axis=1,
+        )
+        Rm, pm = compose(R, p, *pose_exp(delta))
+        rows = [
+            [f"{ti:.6f}", *(f"{x / MM:.9f}" for x in pi), *(f"{x:.12f}" for x in _quat_wxyz(Ri))]
+            for ti, Ri, pi in zip(t, Rm, pm)
+        ]
+        self.files[file] = (["t", "x", "y", "z", "qw", "qx", "qy", "qz"], rows)
+        self.transforms.append({"parent": parent, "child": child, "stream": file,
+                                "sigma": dict(sigma)})
+
+    def unknown(self, parent, child, R, p):
+        self.transforms.append({"parent": parent, "child": child, "unknown": True})
+        self.truth["transforms"][f"T_{parent}_{child}"] = _pose_doc(R, p)
+
+    def known(self, parent, child, R, p):
+        self.transforms.append({
+            "parent": parent, "child": child,
+            "value": {"translation": [float(x / MM) for x in p],
+                      "quaternion_wxyz": [float(x) for x in _quat_wxyz(R)]},
+        })
+
+    def observation(self, entry: dict, file: str, header: list, rows: list):
+        self.files[file] = (header, rows)
+        self.observations.append({**entry, "file": file})
+
+    def write(self, out_dir) -> Path:
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        doc = {
+            "format": "factorcal-dataset/1",
+            "description": f"simulated rig '{self.name}' (factorcal simulate, seed {self.seed})",
+            "length_unit": "mm",
+            "transforms": self.transforms,
+            "sensors": self.sensors,
+            "targets": self.targets,
+            "observations": self.observations,
+        }
+        for file, (header, rows) in self.files.items():
+            with open(out / file, "w", newline="") as fh:
+                w = csv.writer(fh)
+                w.writerow(header)
+                w.writerows(rows)
+        (out / "dataset.yaml").write_text(yaml.safe_dump(doc, sort_keys=False))
+        truth = {"format": "factorcal-truth/1", "length_unit": "mm", "rig": self.name,
+                 "seed": self.seed}
+        truth.update({k: v for k, v in self.truth.items() if v})
+        (out / "truth.yaml").write_text(yaml.safe_dump(truth, sort_keys=False))
+        return out
+
+
+def _pose_doc(R, p):
+    return {"matrix": to_matrix(R, np.asarray(p) / MM).tolist(),
+            "translation": [float(x / MM) for x in p],
+            "quaternion_wxyz": [float(x) for x in _quat_wxyz(R)]}
+
+
+# --- ultrasound helpers ---------------------------------------------------------------------
+
+
+def _probe_image_offset(rng, lever_mm):
+    """T_mount_image of a probe: image x along the mount's x, image y (depth) along the mount's z
+    (away from it), image z = x cross y; image origin ``lever_mm`` out along z, plus a few degrees
+    and millimetres of build error."""
+    R0 = np.column_stack([[1, 0, 0], [0, 0, 1], [0, -1, 0]]).astype(float)
+    R = R0 @ _rot(rng, 5.0)
+    p = (np.array([-30.0, 0.0, lever_mm]) + rng.normal(size=3) * 2.0) * MM
+    return R, p
+
+
+def _point_views(rng, n, p_world_target, R_nominal, spacing, max_tilt_deg):
+    """Poses T_world_image that show a point fiducial at random pixels (inner 70 % of the image)
+    and at a random out-of-plane offset, with tilts up to ``max_tilt_deg`` about random axes."""
+    W, H = US_SIZE
+    u = rng.uniform(0.15 * W, 0.85 * W, n)
+    v = rng.uniform(0.2 * H, 0.85 * H, n)
+    e = rng.normal(size=n) * US_SIGMA_ELEVATION_MM * MM
+    R = np.stack([R_nominal @ _rot(rng, max_tilt_deg) for _ in range(n)])
+    p_img = np.column_stack([spacing[0] * u, spacing[1] * v, e])
+    t = p_world_target - np.einsum("nij,nj->ni", R, p_img)
+    return R, t, np.column_stack([u, v])
+
+
+def _us_rows(t, uv, rng, wire=None):
+    noisy = uv + rng.normal(size=uv.shape) * US_SIGMA_PX
+    if wire is None:
+        return [[f"{a:.6f}", f"{b[0]:.4f}", f"{b[1]:.4f}"] for a, b in zip(t, noisy)]
+    return [[f"{a:.6f}", f"{b[0]:.4f}", f"{b[1]:.4f}", int(w)] for a, b, w in zip(t, noisy, wire)]
+
+
+def _us_sensor(w: RigWriter, spacing):
+    w.sensors["us"] = {"kind": "ultrasound", "frame": "image", "pixel_spacing": "unknown"}
+    w.truth["pixel_spacing"]["us"] = [float(s / MM) for s in spacing]
+
+
+# --- rigs ----------------------------------------------------------------------------------------
+
+
+def rig_bxp(rng, seed, n=50):
+    w = RigWriter("bxp", seed, rng)
+    spacing = np.array(US_SPACING_MM) * MM
+    R_fi, p_fi = _probe_image_offset(rng, 150.0)
+    p_base_cross = np.array([0.5, 0.1, 0.05]) + rng.normal(size=3) * 0.01
+    R_nominal = np.column_stack([[1, 0, 0], [0, 0, -1], [0, 1, 0]]).astype(float)  # depth down
+    R_bi, t_bi, uv = _point_views(rng, n, p_base_cross, R_nominal, spacing, 25.0)
+    R_bf, t_bf = compose(R_bi, t_bi, *inverse(R_fi, p_fi))
+    t = np.arange(n) * 1.0
+    w.stream("base", "flange", "robot.csv", t, R_bf, t_bf, ROBOT_SIGMA)
+    w.unknown("flange", "image", R_fi, p_fi)
+    _us_sensor(w, spacing)
+    w.targets["cross"] = {"kind": "point", "frame": "base"}
+    w.truth["points"]["cross"] = [float(x / MM) for x in p_base_cross]
+    w.observation({"sensor": "us", "target": "cross", "sigma_px": US_SIGMA_PX,
+                   "sigma_elevation": US_SIGMA_ELEVATION_MM},
+                  "us_points.csv", ["t", "u", "v"], _us_rows(t, uv, rng))
+    return w
+
+
+def _tracker_scene(rng):
+    """T_tracker_phantom: the phantom about 1.5 m in front of the tracker, facing it."""
+    R = Rotation.from_euler("xyz", [180, 0, 0], degrees=True).as_matrix() @ _rot(rng, 10.0)
+    p = np.array([0.0, 0.05, 1.5]) + rng.normal(size=3) * 0.02
+    return R, p
+
+
+def rig_crosswire_tracked(rng, seed, n=160):
+    w = RigWriter("crosswire_tracked", seed, rng)
+    spacing = np.array(US_SPACING_MM) * MM
+    R_mi, p_mi = _probe_image_offset(rng, 120.0)
+    R_tp, p_tp = _tracker_scene(rng)
+    p_phantom_cross = np.array([0.075, 0.06, -0.03])  # CAD position in the phantom marker frame
+    p_tracker_cross = R_tp @ p_phantom_cross + p_tp
+    # Probe looks along the phantom's -z (into the water tank): depth axis = phantom -z.
+    R_nominal = R_tp @ np.column_stack([[1, 0, 0], [0, 0, -1], [0, 1, 0]]).astype(float)
+    R_ti, t_ti, uv = _point_views(rng, n, p_tracker_cross, R_nominal, spacing, 20.0)
+    R_tm, t_tm = compose(R_ti, t_ti, *inverse(R_mi, p_mi))
+    t = np.arange(n) / 30.0
+    w.stream("tracker", "probe_marker", "tracker_probe.csv", t, R_tm, t_tm, TRACKER_SIGMA)
+    w.stream("tracker", "phantom_marker", "tracker_phantom.csv", t,
+             np.broadcast_to(R_tp, (n, 3, 3)), np.broadcast_to(p_tp, (n, 3)), TRACKER_SIGMA)
+    w.unknown("probe_marker", "image", R_mi, p_mi)
+    _us_sensor(w, spacing)
+    w.targets["cross"] = {"kind": "point", "frame": "phantom_marker",
+                          "position": [float(x / MM) for x in p_phantom_cross]}
+    w.observation({"sensor": "us", "target": "cross", "sigma_px": US_SIGMA_PX,
+                   "sigma_elevation": US_SIGMA_ELEVATION_MM},
+                  "us_points.csv", ["t", "u", "v"], _us_rows(t, uv, rng))
+    return w
+
+
+def zphantom_wires_mm():
+    """Seed 002's Z phantom: three layers of N wires 10 mm apart, A to C 20 mm, 100 mm long.
+
+    Wires frame: x across the N, y along the sweep (A -> B), z down into the tank. Each layer is
+    [parallel at x=-10, diagonal, parallel at x=+10]; the diagonals alternate direction so that
+    the three middle points are told apart along the sweep.
+    """
+    wires = []
+    for k, z in enumerate((20.0, 30.0, 40.0)):
+        x0, x1 = (-10.0, 10.0) if k % 2 == 0 else (10.0, -10.0)
+        wires.append([[-10.0, 0.0, z], [-10.0, 100.0, z]])
+        wires.append([[x0, 0.0, z], [x1, 100.0, z]])
+        wires.append([[10.0, 0.0, z], [10.0, 100.0, z]])
+    return np.array(wires)
+
+
+def rig_zphantom_tracked(rng, seed, n=160):
+    w = RigWriter("zphantom_tracked", seed, rng)
+    spacing = np.array(US_SPACING_MM) * MM
+    R_mi, p_mi = _probe_image_offset(rng, 120.0)
+    R_tp, p_tp = _tracker_scene(rng)
+    # CAD registration of the wires in the phantom marker frame.
+    R_pw = _rot(rng, 3.0)
+    p_pw = np.array([0.02, -0.03, -0.12]) + rng.normal(size=3) * 0.002
+    R_tw, p_tw = compose(R_tp, p_tp, R_pw, p_pw)
+    wires = zphantom_wires_mm() * MM
+    # The probe stays perpendicular to the phantom bottom and sweeps 50 mm along A -> B and back
+    # (seed 002, 2.5 mm/s): image x = wires x, image y (depth) = wires z, elevation = -wires y.
+    R_wi = np.column_stack([[1, 0, 0], [0, 0, 1], [0, -1, 0]]).astype(float)
+    s = np.linspace(0.0, 2.0, n, endpoint=False)
+    y = 0.010 + 0.050 * np.where(s < 1.0, s, 2.0 - s)
+    origin = np.column_stack([np.full(n, -0.0304), y, np.full(n, 0.0)])
+    R_wi_n = np.broadcast_to(R_wi, (n, 3, 3))
+    R_ti, t_ti = compose(R_tw, p_tw, R_wi_n, origin)
+    R_tm, t_tm = compose(R_ti, t_ti, *inverse(R_mi, p_mi))
+    t = np.arange(n) * (50e-3 / 2.5e-3 * 2.0 / n)  # timestamps of the 40 s sweep
+    # Intersections of each wire with each image plane, in pixels.
+    Ri, ti = inverse(R_wi_n, origin)  # T_image_wires
+    rows_t, rows_uv, rows_w = [], [], []
+    for j, (a, b) in enumerate(wires):
+        a_i = np.einsum("nij,j->ni", Ri, a) + ti
+        b_i = np.einsum("nij,j->ni", Ri, b) + ti
+        lam = a_i[:, 2] / (a_i[:, 2] - b_i[:, 2])
+        q = a_i + lam[:, None] * (b_i - a_i)
+        rows_t.append(t)
+        rows_uv.append(q[:, :2] / spacing)
+        rows_w.append(np.full(n, j))
+    order = np.lexsort((np.concatenate(rows_w), np.concatenate(rows_t)))
+    t_obs = np.concatenate(rows_t)[order]
+    uv = np.concatenate(rows_uv)[order]
+    wire = np.concatenate(rows_w)[order]
+    w.stream("tracker", "probe_marker", "tracker_probe.csv", t, R_tm, t_tm, TRACKER_SIGMA)
+    w.stream("tracker", "phantom_marker", "tracker_phantom.csv", t,
+             np.broadcast_to(R_tp, (n, 3, 3)), np.broadcast_to(p_tp, (n, 3)), TRACKER_SIGMA)
+    w.known("phantom_marker", "wires", R_pw, p_pw)
+    w.unknown("probe_marker", "image", R_mi, p_mi)
+    _us_sensor(w, spacing)
+    w.targets["zph"] = {"kind": "wires", "frame": "wires",
+                        "wires": zphantom_wires_mm().tolist()}
+    w.observation({"sensor": "us", "target": "zph", "sigma_px": US_SIGMA_PX},
+                  "us_wires.csv", ["t", "u", "v", "wire"], _us_rows(t_obs, uv, rng, wire))
+    return w
+
+
+# --- camera helpers --------------------------------------------------------------------------
+
+
+BOARD = {"rows": 6, "cols": 8, "square_mm": 25.0}  # seed 004: 8x6 board of 25 mm
+
+
+def _board_points(rows, cols, square_m):
+    r, c = np.divmod(np.arange(rows * cols), cols)
+    return np.column_stack([c * square_m, r * square_m, np.zeros(rows * cols)])
+
+
+def _camera_intrinsics(rng):
+    fx = 530.0 + rng.normal() * 10
+    return {
+        "fx": fx, "fy": fx * (1 + rng.normal() * 0.002),
+        "cx": 320.0 + rng.normal() * 5, "cy": 240.0 + rng.normal() * 5,
+        "dist": [-0.25 + rng.normal() * 0.02, 0.08 + rng.normal() * 0.01, 0.001, -0.0005, 0.0],
+    }
+
+
+def _camera_views(rng, n, R_world_board, p_world_board, K, board_pts):
+    """Camera poses T_world_camera looking at the board from 0.35-0.6 m, tilted up to 35 deg,
+    with every corner inside the image (10 px margin)."""
+    Kmat = np.array([[K["fx"], 0, K["cx"]], [0, K["fy"], K["cy"]], [0, 0, 1.0]])
+    dist = np.array(K["dist"])
+    centre = board_pts.mean(axis=0)
+    R_out, t_out, uv_out = [], [], []
+    while len(R_out) < n:
+        # camera centre on a cap above the board (board z axis points away from the camera side)
+        tilt = np.radians(rng.uniform(5, 35))
+        az = rng.uniform(0, 2 * np.pi)
+        dist_m = rng.uniform(0.35, 0.6)
+        c_board = centre + dist_m * np.array(
+            [np.sin(tilt) * np.cos(az), np.sin(tilt) * np.sin(az), -np.cos(tilt)]
+        )
+        z = centre + rng.normal(size=3) * 0.01 - c_board
+        z /= np.linalg.norm(z)
+        x = np.cross([0.0, 1.0, 0.0], z)
+        x /= np.linalg.norm(x)
+        y = np.cross(z, x)
+        R_bc = np.column_stack([x, y, z]) @ Rotation.from_euler(
+            "z", rng.uniform(-30, 30), degrees=True).as_matrix()
+        R_cb, t_cb = inverse(R_bc, c_board)
+        uv, _ = cv2.projectPoints(board_pts, cv2.Rodrigues(R_cb)[0], t_cb, Kmat, dist)
+        uv = uv.reshape(-1, 2)
+        if (uv.min(axis=0) < 10).any() or (uv[:, 0] > CAMERA_SIZE[0] - 10).any() or (
+                uv[:, 1] > CAMERA_SIZE[1] - 10).any():
+            continue
+        R_wc, t_wc = compose(R_world_board, p_world_board, R_bc, c_board)
+        R_out.append(R_wc)
+        t_out.append(t_wc)
+        uv_out.append(uv)
+    return np.stack(R_out), np.stack(t_out), uv_out
+
+
+def _corner_rows(t, uv_list, rng):
+    rows = []
+    for ti, uv in zip(t, uv_list):
+        noisy = uv + rng.normal(size=uv.shape) * CORNER_SIGMA_PX
+        rows += [[f"{ti:.6f}", j, f"{a:.4f}", f"{b:.4f}"] for j, (a, b) in enumerate(noisy)]
+    return rows
+
+
+def _hand_camera(rng):
+    """T_flange_camera: camera looking along the flange's z, offset 5-8 cm."""
+    R = _rot(rng, 15.0)
+    p = np.array([0.06, 0.0, 0.05]) + rng.normal(size=3) * 0.01
+    return R, p
+
+
+def _board_target(w: RigWriter):
+    w.targets["board"] = {"kind": "checkerboard", "frame": "board", "rows": BOARD["rows"],
+                          "cols": BOARD["cols"], "square": BOARD["square_mm"]}
+
+
+def rig_handeye(rng, seed, n=20):
+    w = RigWriter("handeye", seed, rng)
+    K = _camera_intrinsics(rng)
+    pts = _board_points(BOARD["rows"], BOARD["cols"], BOARD["square_mm"] * MM)
+    R_bb = Rotation.from_euler("xyz", [180, 0, rng.uniform(-30, 30)], degrees=True).as_matrix()
+    p_bb = np.array([0.6, -0.1, 0.0]) + rng.normal(size=3) * 0.02
+    R_fc, p_fc = _hand_camera(rng)
+    R_bc, t_bc, uv = _camera_views(rng, n, R_bb, p_bb, K, pts)
+    R_bf, t_bf = compose(R_bc, t_bc, *inverse(R_fc, p_fc))
+    t = np.arange(n) * 1.0
+    w.stream("base", "flange", "robot.csv", t, R_bf, t_bf, ROBOT_SIGMA)
+    w.unknown("flange", "camera", R_fc, p_fc)
+    w.unknown("base", "board", R_bb, p_bb)
+    w.sensors["cam"] = {"kind": "camera", "frame": "camera", "model": "opencv5",
+                        "intrinsics": "unknown", "image_size": list(CAMERA_SIZE)}
+    w.truth["intrinsics"]["cam"] = {k: (float(v) if k != "dist" else [float(x) for x in v])
+                                    for k, v in K.items()}
+    _board_target(w)
+    w.observation({"sensor": "cam", "target": "board", "sigma_px": CORNER_SIGMA_PX},
+                  "corners.csv", ["t", "corner", "u", "v"], _corner_rows(t, uv, rng))
+    return w
+
+
+def rig_dual_robot(rng, seed, n=15):
+    w = RigWriter("dual_robot", seed, rng)
+    pts = _board_points(BOARD["rows"], BOARD["cols"], BOARD["square_mm"] * MM)
+    # Two KUKA bases 1.2 m apart, facing each other; the board lies between them.
+    R_b1b2 = Rotation.from_euler("z", 180 + rng.normal() * 5, degrees=True).as_matrix()
+    p_b1b2 = np.array([1.2, 0.0, 0.0]) + rng.normal(size=3) * 0.02
+    R_b1w = Rotation.from_euler("xyz", [180, 0, rng.uniform(-30, 30)], degrees=True).as_matrix()
+    p_b1w = np.array([0.55, -0.1, 0.0]) + rng.normal(size=3) * 0.02
+    w.unknown("base1", "base2", R_b1b2, p_b1b2)
+    w.unknown("base1", "board", R_b1w, p_b1w)
+    R_b2w, p_b2w = compose(*inverse(R_b1b2, p_b1b2), R_b1w, p_b1w)
+    for k, (R_bw, p_bw) in enumerate([(R_b1w, p_b1w), (R_b2w, p_b2w)], start=1):
+        K = _camera_intrinsics(rng)
+        R_fc, p_fc = _hand_camera(rng)
+        R_bc, t_bc, uv = _camera_views(rng, n, R_bw, p_bw, K, pts)
+        R_bf, t_bf = compose(R_bc, t_bc, *inverse(R_fc, p_fc))
+        t = np.arange(n) * 1.0 + 1000.0 * (k - 1)  # the robots take turns
+        w.stream(f"base{k}", f"flange{k}", f"robot{k}.csv", t, R_bf, t_bf, ROBOT_SIGMA)
+        w.unknown(f"flange{k}", f"camera{k}", R_fc, p_fc)
+        w.sensors[f"cam{k}"] = {"kind": "camera", "frame": f"camera{k}", "model": "opencv5",
+                                "intrinsics": {kk: (float(v) if kk != "dist" else
+                                                    [float(x) for x in v])
+                                               for kk, v in K.items()}}
+        w.observation({"sensor": f"cam{k}", "target": "board", "sigma_px": CORNER_SIGMA_PX},
+                      f"corners{k}.csv", ["t", "corner", "u", "v"], _corner_rows(t, uv, rng))
+    _board_target(w)
+    return w
+
+
+def rig_tracker_robot(rng, seed, n=30):
+    w = RigWriter("tracker_robot", seed, rng)
+    # Tracker 1.8 m from the robot base, looking back at it.
+    R_bt = Rotation.from_euler("xyz", [0, 110, 180], degrees=True).as_matrix() @ _rot(rng, 10)
+    p_bt = np.array([1.8, 0.2, 0.6]) + rng.normal(size=3) * 0.05
+    R_fm = _rot(rng, 20.0)
+    p_fm = np.array([0.0, 0.05, 0.08]) + rng.normal(size=3) * 0.01
+    # Flange poses spread over the workspace with rotations up to 40 deg about random axes.
+    R_nom = Rotation.from_euler("y", 90, degrees=True).as_matrix()
+    R_bf = np.stack([R_nom @ _rot(rng, 40.0) for _ in range(n)])
+    t_bf = np.array([0.6, 0.0, 0.4]) + rng.uniform(-0.2, 0.2, size=(n, 3))
+    R_bm, t_bm = compose(R_bf, t_bf, R_fm, p_fm)
+    R_tm, t_tm = compose(*inverse(R_bt, p_bt), R_bm, t_bm)
+    t = np.arange(n) * 1.0
+    w.stream("base", "flange", "robot.csv", t, R_bf, t_bf, ROBOT_SIGMA)
+    w.stream("tracker", "probe_marker", "tracker_marker.csv", t, R_tm, t_tm, TRACKER_SIGMA)
+    w.unknown("base", "tracker", R_bt, p_bt)
+    w.unknown("flange", "probe_marker", R_fm, p_fm)
+    return w
+
+
+RIGS = {
+    "bxp": rig_bxp,
+    "crosswire_tracked": rig_crosswire_tracked,
+    "zphantom_tracked": rig_zphantom_tracked,
+    "handeye": rig_handeye,
+    "dual_robot": rig_dual_robot,
+    "tracker_robot": rig_tracker_robot,
+}
+
+
+def simulate(rig: str, out_dir, seed: int = 0, **kwargs) -> Path:
+    """Write the dataset of a named rig (and its truth.yaml) to ``out_dir``."""
+    if rig not in RIGS:
+        raise KeyError(rig)
+    rng = np.random.default_rng(seed)
+    return RIGS[rig](rng, seed, **kwargs).write(out_dir)

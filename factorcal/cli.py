@@ -1,0 +1,88 @@
+"""Command line: parses arguments and calls one library function per command.
+
+Exit codes: 0 success, 2 bad input (one line on stderr naming the file, the field and what was
+expected; never a traceback).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+EXIT_BAD_INPUT = 2
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="factorcal",
+        description="Joint calibration of robotic-ultrasound and multi-robot cells in one "
+        "GTSAM factor graph, with marginal covariances.",
+    )
+    sub = p.add_subparsers(dest="command", required=True)
+
+    c = sub.add_parser("calibrate", help="solve a factorcal-dataset/1 directory")
+    c.add_argument("dataset", type=Path, help="dataset directory (with dataset.yaml)")
+    c.add_argument("--out", type=Path, required=True, help="output directory for result.yaml")
+    c.add_argument("--quiet", action="store_true", help="print only the result path")
+
+    s = sub.add_parser("simulate", help="write a synthetic dataset of a named rig + truth.yaml")
+    s.add_argument("rig", help="bxp, crosswire_tracked, zphantom_tracked, handeye, "
+                   "dual_robot or tracker_robot")
+    s.add_argument("out_dir", type=Path)
+    s.add_argument("--seed", type=int, default=0)
+
+    d = sub.add_parser("demo", help="calibrate the bundled default dataset")
+    d.add_argument("--out", type=Path, default=Path("factorcal-demo"),
+                   help="output directory (default ./factorcal-demo)")
+    return p
+
+
+def main(argv=None) -> int:
+    args = _parser().parse_args(argv)
+    from .errors import InputError
+
+    try:
+        if args.command == "calibrate":
+            return _calibrate(args.dataset, args.out, args.quiet)
+        if args.command == "simulate":
+            return _simulate(args.rig, args.out_dir, args.seed)
+        if args.command == "demo":
+            from factorcal.datasets import default_dataset
+
+            return _calibrate(default_dataset(), args.out, False)
+    except InputError as err:
+        print(f"factorcal: error: {err}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    return 1
+
+
+def _calibrate(dataset: Path, out: Path, quiet: bool) -> int:
+    from .report import summary_lines
+    from .result import write_result
+    from .solve import calibrate
+
+    solution = calibrate(dataset)
+    path = write_result(solution, out)
+    if not quiet:
+        for line in summary_lines(solution):
+            print(line)
+    print(f"result: {path}")
+    return 0
+
+
+def _simulate(rig: str, out_dir: Path, seed: int) -> int:
+    from factorcal.datasets.rigs import RIGS, simulate
+
+    from .errors import InputError
+
+    if rig not in RIGS:
+        raise InputError("command line", "RIG", f"one of {', '.join(RIGS)}", rig)
+    path = simulate(rig, out_dir, seed=seed)
+    print(f"dataset: {path / 'dataset.yaml'}")
+    print(f"truth:   {path / 'truth.yaml'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

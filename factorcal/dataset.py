@@ -1,0 +1,893 @@
+"""Loader for the ``factorcal-dataset/1`` format (DESIGN.md section 6).
+
+A dataset is a directory holding ``dataset.yaml`` and CSV files. :func:`load_dataset` reads it,
+validates every field and converts every length to SI (metres; angles to radians) at this
+boundary, so that nothing downstream ever sees the dataset's ``length_unit``. Any bad input
+raises :class:`factorcal.errors.InputError` naming the file (relative to the dataset directory),
+the field (a YAML path such as ``transforms[2].sigma.translation``, or ``line 7, column qw`` for
+a CSV, with 1-based file lines and the header on line 1) and what was expected.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from factorcal.errors import InputError
+
+__all__ = [
+    "FORMAT",
+    "QUAT_NORM_TOL",
+    "ROT_ORTHO_TOL",
+    "UNIT_SCALE",
+    "Stream",
+    "Edge",
+    "Sensor",
+    "Target",
+    "Observation",
+    "Dataset",
+    "load_dataset",
+    "quat_wxyz_to_matrix",
+]
+
+FORMAT = "factorcal-dataset/1"
+DATASET_FILE = "dataset.yaml"
+UNIT_SCALE = {"mm": 1e-3, "m": 1.0}
+#: files print about 6 digits, so a stored unit quaternion is only unit to ~1e-6; allow 1e-3
+QUAT_NORM_TOL = 1e-3
+#: max |R^T R - I| allowed for a rotation matrix given in a file (DESIGN.md section 2)
+ROT_ORTHO_TOL = 1e-6
+DEFAULT_SIGMA_ELEVATION_M = 1e-3  # 1 mm beam thickness, whatever the dataset's unit
+DEFAULT_POINT_PAIR_SIGMA_M = 1e-4  # 0.1 mm
+
+# sensor kind, target kind -> observation kind
+_PAIRS = {
+    ("ultrasound", "point"): "us_point",
+    ("ultrasound", "wires"): "us_wire",
+    ("camera", "checkerboard"): "corner",
+    ("pointer", "point"): "point_pair",
+}
+_PAIRS_TEXT = ", ".join(f"{s}+{t}" for s, t in _PAIRS)
+# observation kind -> CSV columns (besides extras, which are ignored)
+_OBS_COLUMNS = {
+    "us_point": ("t", "u", "v"),
+    "us_wire": ("t", "u", "v", "wire"),
+    "corner": ("t", "corner", "u", "v"),
+    "point_pair": ("t",),
+}
+_OBS_KEYS = {
+    "us_point": ("sensor", "target", "file", "sigma_px", "sigma_elevation"),
+    "us_wire": ("sensor", "target", "file", "sigma_px", "sigma_elevation"),
+    "corner": ("sensor", "target", "file", "sigma_px"),
+    "point_pair": ("sensor", "target", "file", "sigma"),
+}
+_TOP_KEYS = ("format", "length_unit", "transforms", "sensors", "targets", "observations",
+             "description", "name")
+
+
+# --------------------------------------------------------------------------------------------
+# data model
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class Stream:
+    """A measured pose stream ``T_parent_child(t)``, SI, sorted by ``t`` (no repeated ``t``)."""
+
+    file: str  # path relative to the dataset directory, as written in dataset.yaml
+    t: np.ndarray  # (N,) seconds, strictly ascending
+    R: np.ndarray  # (N, 3, 3) rotation matrices
+    p: np.ndarray  # (N, 3) translations, metres
+    sigma_rotation: float  # rad, std of the rotation part of delta in T_meas = T_true * Exp(delta)
+    sigma_translation: float  # m
+
+
+@dataclass
+class Edge:
+    """One entry of ``transforms``: the edge ``T_parent_child`` of the frame graph."""
+
+    index: int  # position in the dataset's ``transforms`` list
+    parent: str
+    child: str
+    kind: str  # 'stream' | 'unknown' | 'known'
+    stream: Stream | None = None  # for kind 'stream'
+    R: np.ndarray | None = None  # (3, 3) for kind 'known'
+    p: np.ndarray | None = None  # (3,) metres, for kind 'known'
+
+    @property
+    def name(self) -> str:
+        """``T_<parent>_<child>``, the key the result uses for this edge."""
+        return f"T_{self.parent}_{self.child}"
+
+
+@dataclass
+class Sensor:
+    name: str
+    kind: str  # 'ultrasound' | 'camera' | 'pointer'
+    frame: str
+    pixel_spacing: np.ndarray | None = None  # (2,) m/px (ultrasound); None = unknown
+    intrinsics: np.ndarray | None = None  # (9,) fx,fy,cx,cy,k1,k2,p1,p2,k3 (camera); None = unknown
+    image_size: tuple[int, int] | None = None  # (w, h) pixels
+    tip: np.ndarray | None = None  # (3,) metres in `frame` (pointer only)
+
+
+@dataclass
+class Target:
+    name: str
+    kind: str  # 'point' | 'checkerboard' | 'wires'
+    frame: str
+    position: np.ndarray | None = None  # (3,) m in `frame` (point); None = unknown
+    rows: int | None = None  # inner corners (checkerboard)
+    cols: int | None = None
+    square: float | None = None  # metres (checkerboard)
+    wires: np.ndarray | None = None  # (W, 2, 3) metres in `frame` (wires)
+
+    def board_points(self) -> np.ndarray:
+        """Inner-corner positions in the board frame, (rows*cols, 3): j = r*cols + c at
+        (c*square, r*square, 0), as OpenCV's object points."""
+        if self.kind != "checkerboard":
+            raise ValueError(f"target {self.name!r} is a {self.kind}, not a checkerboard")
+        r, c = np.divmod(np.arange(self.rows * self.cols), self.cols)
+        pts = np.zeros((self.rows * self.cols, 3))
+        pts[:, 0] = c * self.square
+        pts[:, 1] = r * self.square
+        return pts
+
+
+@dataclass
+class Observation:
+    index: int  # position in the dataset's ``observations`` list
+    sensor: str
+    target: str
+    file: str
+    kind: str  # 'us_point' | 'us_wire' | 'corner' | 'point_pair'
+    t: np.ndarray  # (N,) seconds, in file order
+    uv: np.ndarray | None  # (N, 2) pixels (image observations)
+    corner: np.ndarray | None  # (N,) int (corner)
+    wire: np.ndarray | None  # (N,) int (us_wire)
+    line: np.ndarray  # (N,) int, 1-based line in `file` of each row
+    sigma_px: float = 0.0  # pixels (image observations; 0 for point_pair)
+    sigma_elevation: float = DEFAULT_SIGMA_ELEVATION_M  # metres (ultrasound)
+    sigma: float = DEFAULT_POINT_PAIR_SIGMA_M  # metres (point_pair)
+
+    def __len__(self) -> int:
+        return int(self.t.shape[0])
+
+
+@dataclass
+class Dataset:
+    path: Path  # the dataset directory
+    length_unit: str  # 'mm' | 'm'
+    scale: float  # metres per length_unit
+    edges: list[Edge]
+    sensors: dict[str, Sensor]
+    targets: dict[str, Target]
+    observations: list[Observation]
+    name: str | None = None
+    description: str | None = None
+
+    def to_unit(self, x):
+        """SI metres -> the dataset's length unit (for writing results)."""
+        return np.asarray(x, dtype=float) / self.scale
+
+    def from_unit(self, x):
+        """The dataset's length unit -> SI metres."""
+        return np.asarray(x, dtype=float) * self.scale
+
+    def frames(self) -> list[str]:
+        """All frame names, in order of first appearance in ``transforms``."""
+        seen: dict[str, None] = {}
+        for e in self.edges:
+            seen.setdefault(e.parent)
+            seen.setdefault(e.child)
+        return list(seen)
+
+    def edge_between(self, a: str, b: str) -> Edge | None:
+        """The edge joining frames a and b (either direction), or None."""
+        for e in self.edges:
+            if {e.parent, e.child} == {a, b}:
+                return e
+        return None
+
+
+# --------------------------------------------------------------------------------------------
+# rotations
+# --------------------------------------------------------------------------------------------
+
+
+def quat_wxyz_to_matrix(q: np.ndarray) -> np.ndarray:
+    """Unit quaternions (..., 4) in (w, x, y, z) order -> rotation matrices (..., 3, 3)."""
+    q = np.asarray(q, dtype=float)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    R = np.empty(q.shape[:-1] + (3, 3))
+    R[..., 0, 0] = 1 - 2 * (y * y + z * z)
+    R[..., 0, 1] = 2 * (x * y - w * z)
+    R[..., 0, 2] = 2 * (x * z + w * y)
+    R[..., 1, 0] = 2 * (x * y + w * z)
+    R[..., 1, 1] = 1 - 2 * (x * x + z * z)
+    R[..., 1, 2] = 2 * (y * z - w * x)
+    R[..., 2, 0] = 2 * (x * z - w * y)
+    R[..., 2, 1] = 2 * (y * z + w * x)
+    R[..., 2, 2] = 1 - 2 * (x * x + y * y)
+    return R
+
+
+class _Shown:
+    """A ``got`` value shown as is (InputError would repr() a str)."""
+
+    def __init__(self, text: str):
+        self.text = text
+
+    def __str__(self) -> str:
+        return self.text
+
+    def __repr__(self) -> str:
+        return self.text
+
+
+_MISSING = _Shown("nothing (the key is missing)")
+
+
+# --------------------------------------------------------------------------------------------
+# YAML
+# --------------------------------------------------------------------------------------------
+
+
+class _DuplicateKey(yaml.YAMLError):
+    def __init__(self, key, mark):
+        super().__init__(f"duplicate key {key!r}")
+        self.key = key
+        self.mark = mark
+
+
+class _Loader(yaml.SafeLoader):
+    """SafeLoader that refuses repeated mapping keys and reads ``1e-3`` as a float (YAML 1.2)."""
+
+    def construct_mapping(self, node, deep=False):
+        if isinstance(node, yaml.MappingNode):
+            self.flatten_mapping(node)
+            seen = set()
+            for key_node, _ in node.value:
+                key = self.construct_object(key_node, deep=True)
+                try:
+                    if key in seen:
+                        raise _DuplicateKey(key, key_node.start_mark)
+                    seen.add(key)
+                except TypeError:  # unhashable key: let the base class report it
+                    break
+        return super().construct_mapping(node, deep)
+
+
+_Loader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9][0-9_]*)[eE][-+]?[0-9]+$"),
+    list("-+0123456789."),
+)
+
+
+def _oneline(text: str) -> str:
+    return " ".join(text.split())
+
+
+def _load_yaml(path: Path, shown: str) -> Any:
+    try:
+        raw = path.read_bytes()
+    except OSError as e:
+        raise InputError(shown, "file", "a readable dataset.yaml", e.strerror or str(e)) from None
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as e:
+        line = raw[: e.start].count(b"\n") + 1
+        raise InputError(shown, f"line {line}", "UTF-8 text", _Shown(f"byte {raw[e.start]:#04x}")) from None
+    try:
+        return yaml.load(text, Loader=_Loader)  # noqa: S506 (a SafeLoader subclass)
+    except _DuplicateKey as e:
+        raise InputError(shown, f"line {e.mark.line + 1}, column {e.mark.column + 1}",
+                         "each key once per mapping", _Shown(f"key {e.key!r} repeated")) from None
+    except yaml.reader.ReaderError as e:
+        line = text[: e.position].count("\n") + 1
+        ch = e.character if isinstance(e.character, str) else chr(e.character)
+        raise InputError(shown, f"line {line}", "printable text (YAML)",
+                         _Shown(f"character {ord(ch):#06x}")) from None
+    except yaml.MarkedYAMLError as e:
+        mark = e.problem_mark or e.context_mark
+        where = f"line {mark.line + 1}, column {mark.column + 1}" if mark is not None else "YAML"
+        problem = e.problem or e.context or "a syntax error"
+        raise InputError(shown, where, "valid YAML", _Shown(_oneline(str(problem)))) from None
+    except RecursionError:
+        raise InputError(shown, "YAML", "valid YAML", _Shown("nesting too deep")) from None
+    except Exception as e:  # noqa: BLE001 (e.g. ValueError from a bad date; never a traceback)
+        raise InputError(shown, "YAML", "valid YAML", _Shown(_oneline(str(e)) or type(e).__name__)) from None
+
+
+# --------------------------------------------------------------------------------------------
+# field validation helpers (YAML)
+# --------------------------------------------------------------------------------------------
+
+
+def _fmt_key(key: Any) -> str:
+    return key if isinstance(key, str) else repr(key)
+
+
+class _Ctx:
+    """Validation context for dataset.yaml: the shown file name and the length scale."""
+
+    def __init__(self, file: str):
+        self.file = file
+        self.scale = 1.0
+
+    def err(self, field: str, expected: str, got: object = None) -> InputError:
+        return InputError(self.file, field, expected, got)
+
+    def mapping(self, v, path: str, allowed: tuple[str, ...] | None = None, what="a mapping") -> dict:
+        if not isinstance(v, dict):
+            raise self.err(path, what, _got(v))
+        if allowed is not None:
+            for key in v:
+                if key not in allowed:
+                    raise self.err(f"{path}.{_fmt_key(key)}" if path else _fmt_key(key),
+                                   f"one of the keys {', '.join(allowed)} (this key is unknown)")
+        return v
+
+    def require(self, d: dict, key: str, path: str, what: str):
+        if key not in d:
+            raise self.err(_join(path, key), what, _MISSING)
+        return d[key]
+
+    def string(self, v, path: str, what="a non-empty string") -> str:
+        if not isinstance(v, str) or not v.strip():
+            raise self.err(path, what, _got(v))
+        return v
+
+    def number(self, v, path: str, *, positive=False, nonneg=False, what=None) -> float:
+        if what is None:
+            what = ("a number > 0" if positive else "a number >= 0" if nonneg else "a number")
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise self.err(path, what, _got(v))
+        try:
+            x = float(v)
+        except OverflowError:
+            raise self.err(path, f"{what} (finite)", _got(v)) from None
+        if not math.isfinite(x):
+            raise self.err(path, f"{what} (finite)", _got(v))
+        if (positive and not x > 0) or (nonneg and not x >= 0):
+            raise self.err(path, what, _got(v))
+        return x
+
+    def integer(self, v, path: str, *, minimum: int, what=None) -> int:
+        what = what or f"an integer >= {minimum}"
+        if isinstance(v, bool) or not isinstance(v, int) or v < minimum:
+            raise self.err(path, what, _got(v))
+        return int(v)
+
+    def vector(self, v, n: int, path: str, *, positive=False, what=None) -> np.ndarray:
+        what = what or f"a list of {n} numbers" + (" > 0" if positive else "")
+        if not isinstance(v, list) or len(v) != n:
+            raise self.err(path, what, _got(v))
+        return np.array([self.number(x, f"{path}[{i}]", positive=positive) for i, x in enumerate(v)])
+
+    def length(self, v, path: str, **kw) -> float:
+        return self.number(v, path, **kw) * self.scale
+
+
+def _join(path: str, key: str) -> str:
+    return f"{path}.{key}" if path else key
+
+
+def _got(v: object) -> object:
+    if v is None:
+        return _Shown("null")
+    if isinstance(v, str):
+        return v
+    if isinstance(v, bool):
+        return _Shown("true" if v else "false")
+    if isinstance(v, (int, float)):
+        return _Shown(repr(v))
+    if isinstance(v, dict):
+        return _Shown("a mapping")
+    if isinstance(v, list):
+        return _Shown(f"a list of {len(v)}")
+    return _Shown(type(v).__name__)
+
+
+# --------------------------------------------------------------------------------------------
+# CSV
+# --------------------------------------------------------------------------------------------
+
+
+class _Table:
+    """The rows of a CSV file, with their 1-based file line numbers."""
+
+    def __init__(self, file: str, header: list[str], rows: list[list[str]], lines: list[int]):
+        self.file = file
+        self.header = header
+        self.rows = rows
+        self.lines = lines
+        self.index: dict[str, int] = {}
+        for i, name in enumerate(header):
+            self.index.setdefault(name, i)
+
+    def column_index(self, name: str) -> int:
+        if name not in self.index:
+            raise InputError(self.file, f"line 1, column {name}",
+                             f"a header with a column named {name!r}",
+                             _Shown(f"header {','.join(self.header)!r}"))
+        if self.header.count(name) > 1:
+            raise InputError(self.file, f"line 1, column {name}",
+                             f"a single column named {name!r}",
+                             _Shown(f"{self.header.count(name)} columns of that name"))
+        return self.index[name]
+
+    def floats(self, name: str) -> np.ndarray:
+        i = self.column_index(name)
+        cells = [r[i] for r in self.rows]
+        try:
+            vals = np.array([float(c) for c in cells], dtype=float)
+        except ValueError:
+            for c, ln in zip(cells, self.lines):
+                try:
+                    float(c)
+                except ValueError:
+                    raise InputError(self.file, f"line {ln}, column {name}", "a number",
+                                     c.strip() if c.strip() else _Shown("an empty cell")) from None
+            raise  # pragma: no cover (float() failed once, so it fails again above)
+        bad = ~np.isfinite(vals)
+        if bad.any():
+            k = int(np.argmax(bad))
+            raise InputError(self.file, f"line {self.lines[k]}, column {name}", "a finite number",
+                             cells[k].strip())
+        return vals
+
+    def indices(self, name: str, count: int, what: str) -> np.ndarray:
+        """A column of integers in [0, count), e.g. corner or wire indices."""
+        i = self.column_index(name)
+        out = np.empty(len(self.rows), dtype=np.int64)
+        for k, row in enumerate(self.rows):
+            cell = row[i].strip()
+            try:
+                v = int(cell)
+            except ValueError:
+                try:
+                    f = float(cell)
+                except ValueError:
+                    f = math.nan
+                if not (math.isfinite(f) and f.is_integer()):
+                    raise InputError(self.file, f"line {self.lines[k]}, column {name}",
+                                     f"an integer {what}",
+                                     cell if cell else _Shown("an empty cell")) from None
+                v = int(f)
+            if not 0 <= v < count:
+                raise InputError(self.file, f"line {self.lines[k]}, column {name}",
+                                 f"{what} from 0 to {count - 1}", _Shown(cell))
+            out[k] = v
+        return out
+
+
+def _read_table(root: Path, rel: str, ref_ctx: _Ctx, ref_field: str) -> _Table:
+    path = root / rel
+    if not path.is_file():
+        why = "is not a file" if path.exists() else "does not exist"
+        raise ref_ctx.err(ref_field, "a CSV file in the dataset directory",
+                          _Shown(f"{rel!r}, which {why}"))
+    try:
+        raw = path.read_bytes()
+    except OSError as e:
+        raise InputError(rel, "file", "a readable CSV file", _Shown(e.strerror or str(e))) from None
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as e:
+        line = raw[: e.start].count(b"\n") + 1
+        raise InputError(rel, f"line {line}", "UTF-8 text",
+                         _Shown(f"byte {raw[e.start]:#04x}")) from None
+    if not text.strip():
+        raise InputError(rel, "line 1", "a header row naming the columns", _Shown("an empty file"))
+    reader = csv.reader(io.StringIO(text, newline=""))
+    rows: list[list[str]] = []
+    lines: list[int] = []
+    header: list[str] | None = None
+    try:
+        for row in reader:
+            if header is None:
+                header = [h.strip() for h in row]
+                if reader.line_num != 1 or not any(header):
+                    raise InputError(rel, "line 1", "a header row naming the columns",
+                                     _Shown("a blank line" if not any(header) else "a multi-line header"))
+                continue
+            if not row or not any(c.strip() for c in row):
+                continue  # blank line
+            if len(row) != len(header):
+                raise InputError(rel, f"line {reader.line_num}",
+                                 f"{len(header)} comma-separated fields, as in the header",
+                                 _Shown(f"{len(row)} fields"))
+            rows.append(row)
+            lines.append(reader.line_num)
+    except csv.Error as e:
+        raise InputError(rel, f"line {reader.line_num or 1}", "well-formed CSV", _Shown(str(e))) from None
+    assert header is not None
+    if not rows:
+        raise InputError(rel, "line 2", "at least one data row after the header",
+                         _Shown("end of file"))
+    return _Table(rel, header, rows, lines)
+
+
+def _load_stream(root: Path, ctx: _Ctx, rel: str, ref_field: str, sig_rot: float, sig_tr: float) -> Stream:
+    tab = _read_table(root, rel, ctx, ref_field)
+    cols = {c: tab.floats(c) for c in ("t", "x", "y", "z", "qw", "qx", "qy", "qz")}
+    q = np.stack([cols["qw"], cols["qx"], cols["qy"], cols["qz"]], axis=1)
+    norm = np.linalg.norm(q, axis=1)
+    bad = np.abs(norm - 1.0) > QUAT_NORM_TOL
+    if bad.any():
+        k = int(np.argmax(bad))
+        raise InputError(rel, f"line {tab.lines[k]}, columns qw,qx,qy,qz",
+                         f"a unit quaternion (norm 1 within {QUAT_NORM_TOL:g})",
+                         _Shown(f"norm {norm[k]:.6g}"))
+    q /= norm[:, None]
+    t = cols["t"]
+    p = np.stack([cols["x"], cols["y"], cols["z"]], axis=1) * ctx.scale
+    order = np.argsort(t, kind="stable")
+    t = t[order]
+    same = np.flatnonzero(np.diff(t) == 0)
+    if same.size:
+        a, b = sorted((tab.lines[order[same[0]]], tab.lines[order[same[0] + 1]]))
+        raise InputError(rel, f"line {b}, column t", f"a timestamp not already used (line {a} has it)",
+                         _Shown(repr(float(t[same[0]]))))
+    return Stream(file=rel, t=t, R=quat_wxyz_to_matrix(q[order]), p=p[order],
+                  sigma_rotation=sig_rot, sigma_translation=sig_tr)
+
+
+# --------------------------------------------------------------------------------------------
+# sections of dataset.yaml
+# --------------------------------------------------------------------------------------------
+
+
+def _rotation_from_matrix(ctx: _Ctx, v, path: str) -> tuple[np.ndarray, np.ndarray]:
+    what = "a 4x4 matrix as a list of 4 rows of 4 numbers"
+    if not isinstance(v, list) or len(v) != 4 or not all(isinstance(r, list) and len(r) == 4 for r in v):
+        raise ctx.err(path, what, _got(v))
+    M = np.array([[ctx.number(x, f"{path}[{i}][{j}]") for j, x in enumerate(r)] for i, r in enumerate(v)])
+    if np.max(np.abs(M[3] - [0, 0, 0, 1])) > ROT_ORTHO_TOL:
+        raise ctx.err(f"{path}[3]", "[0, 0, 0, 1] as the last row of a rigid transform",
+                      _Shown(str(M[3].tolist())))
+    R = M[:3, :3]
+    off = float(np.max(np.abs(R.T @ R - np.eye(3))))
+    if off > ROT_ORTHO_TOL:
+        raise ctx.err(path, f"an orthonormal rotation part (max |R^T R - I| <= {ROT_ORTHO_TOL:g})",
+                      _Shown(f"max |R^T R - I| = {off:.3g}"))
+    if np.linalg.det(R) < 0:
+        raise ctx.err(path, "a rotation part with det +1", _Shown("a reflection (det -1)"))
+    U, _, Vt = np.linalg.svd(R)  # nearest rotation: removes the <= 1e-6 print noise
+    return U @ Vt, M[:3, 3] * ctx.scale
+
+
+def _known_value(ctx: _Ctx, v, path: str) -> tuple[np.ndarray, np.ndarray]:
+    keys = ("translation", "quaternion_wxyz", "quaternion_xyzw", "matrix")
+    v = ctx.mapping(v, path, keys, what="a mapping {translation: [x, y, z], quaternion_wxyz: "
+                    "[w, x, y, z]} or {matrix: 4x4 rows}")
+    if "matrix" in v:
+        if len(v) > 1:
+            other = next(k for k in v if k != "matrix")
+            raise ctx.err(f"{path}.{other}", "either matrix alone or translation with a quaternion")
+        return _rotation_from_matrix(ctx, v["matrix"], f"{path}.matrix")
+    quats = [k for k in ("quaternion_wxyz", "quaternion_xyzw") if k in v]
+    if len(quats) != 1:
+        raise ctx.err(path, "exactly one of quaternion_wxyz, quaternion_xyzw (or matrix)",
+                      _Shown("both" if quats else "neither"))
+    p = ctx.vector(ctx.require(v, "translation", path, "a list of 3 numbers"), 3,
+                   f"{path}.translation") * ctx.scale
+    qk = quats[0]
+    q = ctx.vector(v[qk], 4, f"{path}.{qk}")
+    if qk == "quaternion_xyzw":
+        q = q[[3, 0, 1, 2]]
+    n = float(np.linalg.norm(q))
+    if abs(n - 1.0) > QUAT_NORM_TOL:
+        raise ctx.err(f"{path}.{qk}", f"a unit quaternion (norm 1 within {QUAT_NORM_TOL:g})",
+                      _Shown(f"norm {n:.6g}"))
+    return quat_wxyz_to_matrix(q / n), p
+
+
+def _transforms(ctx: _Ctx, root: Path, v) -> list[Edge]:
+    if not isinstance(v, list) or not v:
+        raise ctx.err("transforms", "a non-empty list of {parent, child, stream|unknown|value}",
+                      _got(v))
+    keys = ("parent", "child", "stream", "sigma", "unknown", "value")
+    edges: list[Edge] = []
+    pairs: dict[frozenset, int] = {}
+    for i, item in enumerate(v):
+        path = f"transforms[{i}]"
+        item = ctx.mapping(item, path, keys, what="a mapping {parent, child, stream|unknown|value}")
+        parent = ctx.string(ctx.require(item, "parent", path, "a frame name"), f"{path}.parent",
+                            "a frame name (non-empty string)")
+        child = ctx.string(ctx.require(item, "child", path, "a frame name"), f"{path}.child",
+                           "a frame name (non-empty string)")
+        if parent == child:
+            raise ctx.err(f"{path}.child", "a frame other than the parent", child)
+        pair = frozenset((parent, child))
+        if pair in pairs:
+            raise ctx.err(path, f"frames {parent!r} and {child!r} joined once only "
+                          f"(transforms[{pairs[pair]}] already joins them)")
+        pairs[pair] = i
+        kinds = [k for k in ("stream", "unknown", "value") if k in item]
+        if len(kinds) != 1:
+            raise ctx.err(path, "exactly one of stream: FILE, unknown: true, value: {...}",
+                          _Shown(", ".join(kinds) if kinds else "none of them"))
+        kind = kinds[0]
+        if "sigma" in item and kind != "stream":
+            raise ctx.err(f"{path}.sigma", "sigma only on a stream edge")
+        if kind == "stream":
+            rel = ctx.string(item["stream"], f"{path}.stream", "a CSV file name")
+            sig_tr = sig_rot = 0.0
+            if "sigma" in item:
+                sp = f"{path}.sigma"
+                s = ctx.mapping(item["sigma"], sp, ("translation", "rotation_deg"),
+                                what="a mapping {translation: L, rotation_deg: D}")
+                if "translation" in s:
+                    sig_tr = ctx.length(s["translation"], f"{sp}.translation", nonneg=True)
+                if "rotation_deg" in s:
+                    sig_rot = math.radians(ctx.number(s["rotation_deg"], f"{sp}.rotation_deg",
+                                                      nonneg=True))
+            stream = _load_stream(root, ctx, rel, f"{path}.stream", sig_rot, sig_tr)
+            edges.append(Edge(i, parent, child, "stream", stream=stream))
+        elif kind == "unknown":
+            if item["unknown"] is not True:
+                raise ctx.err(f"{path}.unknown", "true (or give stream: or value: instead)",
+                              _got(item["unknown"]))
+            edges.append(Edge(i, parent, child, "unknown"))
+        else:
+            R, p = _known_value(ctx, item["value"], f"{path}.value")
+            edges.append(Edge(i, parent, child, "known", R=R, p=p))
+    return edges
+
+
+def _image_size(ctx: _Ctx, v, path: str) -> tuple[int, int]:
+    if not isinstance(v, list) or len(v) != 2:
+        raise ctx.err(path, "[width, height] in pixels", _got(v))
+    w = ctx.integer(v[0], f"{path}[0]", minimum=1, what="a width in pixels (integer >= 1)")
+    h = ctx.integer(v[1], f"{path}[1]", minimum=1, what="a height in pixels (integer >= 1)")
+    return (w, h)
+
+
+def _sensors(ctx: _Ctx, v) -> dict[str, Sensor]:
+    v = ctx.mapping(v, "sensors", what="a mapping of sensor names to {kind, frame, ...}")
+    allowed = {
+        "ultrasound": ("kind", "frame", "pixel_spacing", "image_size"),
+        "camera": ("kind", "frame", "model", "intrinsics", "image_size"),
+        "pointer": ("kind", "frame", "tip"),
+    }
+    out: dict[str, Sensor] = {}
+    for name, s in v.items():
+        if not isinstance(name, str) or not name.strip():
+            raise ctx.err(f"sensors.{_fmt_key(name)}", "a sensor name (non-empty string)", _got(name))
+        path = f"sensors.{name}"
+        s = ctx.mapping(s, path, what="a mapping {kind, frame, ...}")
+        kind = ctx.require(s, "kind", path, "one of ultrasound, camera, pointer")
+        if not isinstance(kind, str) or kind not in allowed:
+            raise ctx.err(f"{path}.kind", "one of ultrasound, camera, pointer", _got(kind))
+        ctx.mapping(s, path, allowed[kind])
+        frame = ctx.string(ctx.require(s, "frame", path, "a frame name"), f"{path}.frame",
+                           "a frame name (non-empty string)")
+        sensor = Sensor(name=name, kind=kind, frame=frame)
+        if "image_size" in s:
+            sensor.image_size = _image_size(ctx, s["image_size"], f"{path}.image_size")
+        if kind == "ultrasound":
+            ps = ctx.require(s, "pixel_spacing", path, "unknown or [su, sv]")
+            if ps != "unknown":
+                sensor.pixel_spacing = ctx.vector(
+                    ps, 2, f"{path}.pixel_spacing", positive=True,
+                    what=f"unknown or [su, sv] ({_unit_name(ctx)} per pixel, > 0)") * ctx.scale
+        elif kind == "camera":
+            model = s.get("model", "opencv5")
+            if model != "opencv5":
+                raise ctx.err(f"{path}.model", "opencv5", _got(model))
+            intr = ctx.require(s, "intrinsics", path, "unknown or {fx, fy, cx, cy, dist}")
+            if intr != "unknown":
+                ip = f"{path}.intrinsics"
+                intr = ctx.mapping(intr, ip, ("fx", "fy", "cx", "cy", "dist"),
+                                   what="unknown or a mapping {fx, fy, cx, cy, dist}")
+                vals = [ctx.number(ctx.require(intr, k, ip, "a number"), f"{ip}.{k}",
+                                   positive=k in ("fx", "fy")) for k in ("fx", "fy", "cx", "cy")]
+                dist = intr.get("dist", [0.0] * 5)
+                if not isinstance(dist, list) or len(dist) not in (4, 5):
+                    raise ctx.err(f"{ip}.dist", "[k1, k2, p1, p2] or [k1, k2, p1, p2, k3]", _got(dist))
+                d = [ctx.number(x, f"{ip}.dist[{j}]") for j, x in enumerate(dist)]
+                sensor.intrinsics = np.array(vals + d + [0.0] * (5 - len(d)))
+        else:
+            sensor.tip = (ctx.vector(s["tip"], 3, f"{path}.tip") * ctx.scale
+                          if "tip" in s else np.zeros(3))
+        out[name] = sensor
+    return out
+
+
+def _unit_name(ctx: _Ctx) -> str:
+    return {1e-3: "mm", 1.0: "m"}.get(ctx.scale, "length unit")
+
+
+def _targets(ctx: _Ctx, v) -> dict[str, Target]:
+    v = ctx.mapping(v, "targets", what="a mapping of target names to {kind, frame, ...}")
+    allowed = {
+        "point": ("kind", "frame", "position"),
+        "checkerboard": ("kind", "frame", "rows", "cols", "square"),
+        "wires": ("kind", "frame", "wires"),
+    }
+    out: dict[str, Target] = {}
+    for name, g in v.items():
+        if not isinstance(name, str) or not name.strip():
+            raise ctx.err(f"targets.{_fmt_key(name)}", "a target name (non-empty string)", _got(name))
+        path = f"targets.{name}"
+        g = ctx.mapping(g, path, what="a mapping {kind, frame, ...}")
+        kind = ctx.require(g, "kind", path, "one of point, checkerboard, wires")
+        if not isinstance(kind, str) or kind not in allowed:
+            raise ctx.err(f"{path}.kind", "one of point, checkerboard, wires", _got(kind))
+        ctx.mapping(g, path, allowed[kind])
+        frame = ctx.string(ctx.require(g, "frame", path, "a frame name"), f"{path}.frame",
+                           "a frame name (non-empty string)")
+        target = Target(name=name, kind=kind, frame=frame)
+        if kind == "point":
+            if "position" in g:
+                target.position = ctx.vector(g["position"], 3, f"{path}.position") * ctx.scale
+        elif kind == "checkerboard":
+            target.rows = ctx.integer(ctx.require(g, "rows", path, "an integer >= 2"),
+                                      f"{path}.rows", minimum=2,
+                                      what="a count of inner corners (integer >= 2)")
+            target.cols = ctx.integer(ctx.require(g, "cols", path, "an integer >= 2"),
+                                      f"{path}.cols", minimum=2,
+                                      what="a count of inner corners (integer >= 2)")
+            target.square = ctx.length(ctx.require(g, "square", path, "a number > 0"),
+                                       f"{path}.square", positive=True)
+        else:
+            wp = f"{path}.wires"
+            ws = ctx.require(g, "wires", path, "a list of wires [[x,y,z],[x,y,z]]")
+            if not isinstance(ws, list) or not ws:
+                raise ctx.err(wp, "a non-empty list of wires [[x,y,z],[x,y,z]]", _got(ws))
+            arr = np.empty((len(ws), 2, 3))
+            for k, w in enumerate(ws):
+                if not isinstance(w, list) or len(w) != 2:
+                    raise ctx.err(f"{wp}[{k}]", "a wire as two points [[x,y,z],[x,y,z]]", _got(w))
+                for e in range(2):
+                    arr[k, e] = ctx.vector(w[e], 3, f"{wp}[{k}][{e}]")
+                if np.array_equal(arr[k, 0], arr[k, 1]):
+                    raise ctx.err(f"{wp}[{k}]", "two distinct points", _Shown("the same point twice"))
+            target.wires = arr * ctx.scale
+        out[name] = target
+    return out
+
+
+def _observations(ctx: _Ctx, root: Path, v, sensors: dict[str, Sensor],
+                  targets: dict[str, Target]) -> list[Observation]:
+    # An empty list is allowed: a cell of pose streams alone (tracker-robot AX = YB) has no
+    # image observations; its pose-chain factors come from the transforms (DESIGN.md section 5).
+    if not isinstance(v, list):
+        raise ctx.err("observations", "a list of {sensor, target, file, ...} (may be [])", _got(v))
+    every = ("sensor", "target", "file", "sigma_px", "sigma_elevation", "sigma")
+    out: list[Observation] = []
+    for i, item in enumerate(v):
+        path = f"observations[{i}]"
+        item = ctx.mapping(item, path, every, what="a mapping {sensor, target, file, ...}")
+        sname = ctx.string(ctx.require(item, "sensor", path, "a sensor name"), f"{path}.sensor",
+                           "a sensor name")
+        if sname not in sensors:
+            raise ctx.err(f"{path}.sensor", "a sensor declared under sensors"
+                          + (f" ({', '.join(sensors)})" if sensors else " (none are)"), sname)
+        tname = ctx.string(ctx.require(item, "target", path, "a target name"), f"{path}.target",
+                           "a target name")
+        if tname not in targets:
+            raise ctx.err(f"{path}.target", "a target declared under targets"
+                          + (f" ({', '.join(targets)})" if targets else " (none are)"), tname)
+        sensor, target = sensors[sname], targets[tname]
+        kind = _PAIRS.get((sensor.kind, target.kind))
+        if kind is None:
+            raise ctx.err(path, f"a sensor+target pair of kinds {_PAIRS_TEXT}",
+                          _Shown(f"{sensor.kind}+{target.kind} (sensor {sname!r}, target {tname!r})"))
+        ctx.mapping(item, path, _OBS_KEYS[kind])
+        rel = ctx.string(ctx.require(item, "file", path, "a CSV file name"), f"{path}.file",
+                         "a CSV file name")
+        sigma_px = 0.0
+        if kind != "point_pair":
+            sigma_px = ctx.number(ctx.require(item, "sigma_px", path, "a number > 0 (pixels)"),
+                                  f"{path}.sigma_px", positive=True, what="a number > 0 (pixels)")
+        sig_el = DEFAULT_SIGMA_ELEVATION_M
+        if "sigma_elevation" in item:
+            sig_el = ctx.length(item["sigma_elevation"], f"{path}.sigma_elevation", positive=True)
+        sig = DEFAULT_POINT_PAIR_SIGMA_M
+        if "sigma" in item:
+            sig = ctx.length(item["sigma"], f"{path}.sigma", positive=True)
+        tab = _read_table(root, rel, ctx, f"{path}.file")
+        t = tab.floats("t")
+        uv = corner = wire = None
+        if kind != "point_pair":
+            uv = np.stack([tab.floats("u"), tab.floats("v")], axis=1)
+        if kind == "corner":
+            n = target.rows * target.cols
+            corner = tab.indices("corner", n, f"corner index of the {target.rows}x{target.cols} "
+                                 f"board {tname!r}")
+        if kind == "us_wire":
+            wire = tab.indices("wire", len(target.wires), f"wire index of target {tname!r}")
+        line = np.asarray(tab.lines, dtype=np.int64)
+        _check_unique(tab, t, corner if corner is not None else wire,
+                      "corner" if corner is not None else "wire")
+        out.append(Observation(index=i, sensor=sname, target=tname, file=rel, kind=kind, t=t,
+                               uv=uv, corner=corner, wire=wire, line=line, sigma_px=sigma_px,
+                               sigma_elevation=sig_el, sigma=sig))
+    return out
+
+
+def _check_unique(tab: _Table, t: np.ndarray, idx: np.ndarray | None, idx_name: str) -> None:
+    """Refuse a repeated row key: (t, corner), (t, wire), or t alone."""
+    if idx is None:
+        order = np.argsort(t, kind="stable")
+        dup = np.flatnonzero(np.diff(t[order]) == 0)
+    else:
+        order = np.lexsort((idx, t))
+        dup = np.flatnonzero((np.diff(t[order]) == 0) & (np.diff(idx[order]) == 0))
+    if dup.size:
+        a, b = sorted((tab.lines[order[dup[0]]], tab.lines[order[dup[0] + 1]]))
+        what = "t" if idx is None else f"t and {idx_name}"
+        raise InputError(tab.file, f"line {b}", f"each {what} once (line {a} has the same {what})",
+                         _Shown(f"t = {float(t[order[dup[0]]])!r}" + ("" if idx is None else
+                                f", {idx_name} = {int(idx[order[dup[0]]])}")))
+
+
+# --------------------------------------------------------------------------------------------
+# entry point
+# --------------------------------------------------------------------------------------------
+
+
+def load_dataset(path: str | Path) -> Dataset:
+    """Read and validate a ``factorcal-dataset/1`` directory; everything comes back in SI.
+
+    ``path`` is the dataset directory (or its ``dataset.yaml``). Raises InputError on any bad
+    input, naming the file, the field and what was expected.
+    """
+    path = Path(path)
+    if path.is_file() and path.name == DATASET_FILE:
+        path = path.parent
+    if not path.is_dir():
+        raise InputError(str(path), "path", "a dataset directory holding dataset.yaml",
+                         _Shown("no such directory" if not path.exists() else "a file"))
+    yml = path / DATASET_FILE
+    if not yml.is_file():
+        raise InputError(str(yml), "file", f"a {DATASET_FILE} in the dataset directory",
+                         _Shown("no such file"))
+    ctx = _Ctx(DATASET_FILE)
+    doc = _load_yaml(yml, DATASET_FILE)
+    if not isinstance(doc, dict):
+        raise ctx.err("top level", "a mapping with format, length_unit, transforms, sensors, "
+                      "targets, observations",
+                      _Shown("an empty file") if doc is None else _got(doc))
+    fmt = ctx.require(doc, "format", "", repr(FORMAT))
+    if fmt != FORMAT:
+        raise ctx.err("format", repr(FORMAT), _got(fmt))
+    ctx.mapping(doc, "", _TOP_KEYS)
+    unit = ctx.require(doc, "length_unit", "", "mm or m")
+    if not isinstance(unit, str) or unit not in UNIT_SCALE:
+        raise ctx.err("length_unit", "mm or m", _got(unit))
+    ctx.scale = UNIT_SCALE[unit]
+    name = description = None
+    if "name" in doc:
+        name = ctx.string(doc["name"], "name", "a string")
+    if "description" in doc:
+        if not isinstance(doc["description"], str):
+            raise ctx.err("description", "a string", _got(doc["description"]))
+        description = doc["description"]
+    for key in ("transforms", "sensors", "targets", "observations"):
+        ctx.require(doc, key, "", {"transforms": "a non-empty list", "observations":
+                                   "a list (may be [])"}.get(key, "a mapping (may be {})"))
+    edges = _transforms(ctx, path, doc["transforms"])
+    sensors = _sensors(ctx, doc["sensors"])
+    targets = _targets(ctx, doc["targets"])
+    frames = {e.parent for e in edges} | {e.child for e in edges}
+    for kind, items in (("sensors", sensors), ("targets", targets)):
+        for n, item in items.items():
+            if item.frame not in frames:
+                raise ctx.err(f"{kind}.{n}.frame", "a frame that some entry of transforms joins",
+                              item.frame)
+    observations = _observations(ctx, path, doc["observations"], sensors, targets)
+    return Dataset(path=path, length_unit=unit, scale=ctx.scale, edges=edges, sensors=sensors,
+                   targets=targets, observations=observations, name=name, description=description)

@@ -1,0 +1,434 @@
+"""The joint engine: every observation of the cell in ONE GTSAM factor graph.
+
+Building the problem
+    For every observation row the engine finds, in the frame graph active at the row's time, the
+    chain from the sensor frame to the target frame, and looks up each stream on it at that time.
+    Every stream edge that closes a cycle becomes a pose-loop residual at each time all of the
+    cycle's streams are sampled. Rows that share one chain are evaluated together (vectorised).
+
+Stream noise
+    A stream sample is ``T_measured = T_true * Exp(delta)``, ``delta ~ N(0, diag(sigma))``. Rather
+    than one Pose3 variable per sample, the noise is marginalised exactly to first order: all
+    residuals at one time ``t`` form a block whose covariance is
+    ``Sigma_b = diag(sigma_meas^2) + J_delta Sigma_delta J_delta^T`` (``J_delta`` the Jacobian of
+    the block's residuals w.r.t. every stream sample at ``t``), re-evaluated at every
+    linearisation, and the block is whitened by its Cholesky factor. This equals the Schur
+    complement of per-sample pose variables with priors, so the marginal covariances include the
+    robot's and the tracker's noise, at the cost of one batched factor (GTSAM_NOTES: batched
+    numpy factors are ~45x faster than one CustomFactor per measurement).
+
+Variables
+    Pose3 per unknown edge (``T_parent_child`` as declared), Vector2 pixel spacing per ultrasound
+    sensor with unknown spacing, Vector9 ``[fx, fy, cx, cy, k1, k2, p1, p2, k3]`` per camera with
+    unknown intrinsics, Vector3 per point target with unknown position. SI units inside.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+
+from factorcal.factors import camera_corner, point_pair, pose_loop, us_point, us_wire
+
+from .errors import InputError
+from .frames import Chain, FrameGraph
+from .lie import adjoint, compose, inverse
+
+POSE_DOF = 6
+#: Residual dimension per row of each kind.
+ROW_DIM = {"us_point": 3, "us_wire": 2, "corner": 2, "point_pair": 3, "loop": 6}
+#: Relative jitter added to a block covariance's diagonal if Cholesky fails (exactly singular).
+CHOLESKY_JITTER = 1e-12
+
+
+@dataclass
+class Variable:
+    name: str  # e.g. "T_flange_image", "pixel_spacing/us", "intrinsics/cam", "points/cross"
+    kind: str  # "pose" | "spacing" | "intrinsics" | "point"
+    dim: int
+    key: int
+    ref: object = None  # edge index, sensor name or target name
+
+
+@dataclass
+class Group:
+    """Rows of one observation (or of one cycle) that share one chain."""
+
+    kind: str
+    chain: Chain
+    t: np.ndarray  # (n,)
+    samples: dict  # stream edge index -> (n,) sample indices
+    obs: object = None  # the dataset Observation, None for a loop
+    rows: np.ndarray = None  # (n,) row indices into the observation's arrays
+    label: str = ""
+    offset: int = 0  # first residual index in the stacked vector
+    data: dict = field(default_factory=dict)  # per-kind constant inputs (uv, points, ...)
+
+    @property
+    def n(self) -> int:
+        return len(self.t)
+
+    @property
+    def size(self) -> int:
+        return self.n * ROW_DIM[self.kind]
+
+
+class Problem:
+    """The assembled problem: variables, residual groups, noise blocks."""
+
+    def __init__(self, dataset):
+        self.ds = dataset
+        self.graph = FrameGraph(dataset.edges)
+        self.variables: dict[str, Variable] = {}
+        self._make_variables()
+        self.groups: list[Group] = []
+        self._make_observation_groups()
+        self._make_loop_groups()
+        if not self.groups:
+            raise InputError("dataset.yaml", "observations", "at least one observation row")
+        self._layout()
+
+    # --- variables ---------------------------------------------------------------------------
+    def _add(self, name, kind, dim, ref):
+        self.variables[name] = Variable(name, kind, dim, len(self.variables), ref)
+
+    def _make_variables(self):
+        for e in self.ds.edges:
+            if e.kind == "unknown":
+                self._add(f"T_{e.parent}_{e.child}", "pose", POSE_DOF, e.index)
+        for name, s in self.ds.sensors.items():
+            if s.kind == "ultrasound" and s.pixel_spacing is None:
+                self._add(f"pixel_spacing/{name}", "spacing", 2, name)
+            if s.kind == "camera" and s.intrinsics is None:
+                self._add(f"intrinsics/{name}", "intrinsics", 9, name)
+        for name, g in self.ds.targets.items():
+            if g.kind == "point" and g.position is None:
+                self._add(f"points/{name}", "point", 3, name)
+        self.pose_var_of_edge = {
+            v.ref: v for v in self.variables.values() if v.kind == "pose"
+        }
+
+    # --- observation groups ------------------------------------------------------------------
+    def _make_observation_groups(self):
+        g = self.graph
+        for obs in self.ds.observations:
+            sensor = self.ds.sensors[obs.sensor]
+            target = self.ds.targets[obs.target]
+            active = g.active_streams(obs.t)
+            patterns, inverse_idx = np.unique(active, axis=0, return_inverse=True)
+            inverse_idx = np.asarray(inverse_idx).reshape(-1)
+            for k, pattern in enumerate(patterns):
+                rows = np.flatnonzero(inverse_idx == k)
+                streams = tuple(s for s, on in zip(g.streams, pattern) if on)
+                chain = g.chain(streams, sensor.frame, target.frame)
+                if chain is None:
+                    self._no_chain(obs, sensor, target, rows[0], streams)
+                t = obs.t[rows]
+                samples = {i: g.sample_index(i, t) for i, _ in chain if g.edge(i).kind == "stream"}
+                self.groups.append(
+                    Group(obs.kind, chain, t, samples, obs, rows, label=self._obs_label(obs))
+                )
+
+    def _obs_label(self, obs) -> str:
+        return f"{obs.sensor}/{obs.target}"
+
+    def _no_chain(self, obs, sensor, target, row, streams):
+        g = self.graph
+        full = g.static_chain(sensor.frame, target.frame)
+        if full is None:
+            raise InputError(
+                "dataset.yaml",
+                f"observations[{obs.index}]",
+                f"a chain of transforms from sensor frame '{sensor.frame}' "
+                f"to target frame '{target.frame}'",
+                "none joins them",
+            )
+        missing = [
+            g.edge(i).stream.file
+            for i, _ in full
+            if g.edge(i).kind == "stream" and i not in streams
+        ]
+        raise InputError(
+            obs.file,
+            f"line {int(obs.line[row])}, column t",
+            f"a sample of {', '.join(missing)} at t = {obs.t[row]:.6f} s (within 1e-6 s)",
+            "no sample at that time",
+        )
+
+    # --- loop groups ---------------------------------------------------------------------------
+    def _make_loop_groups(self):
+        g = self.graph
+        if not g.streams:
+            return
+        times = np.unique(np.concatenate([g.edge(i).stream.t for i in g.streams]))
+        active = g.active_streams(times)
+        patterns, inverse_idx = np.unique(active, axis=0, return_inverse=True)
+        inverse_idx = np.asarray(inverse_idx).reshape(-1)
+        by_cycle: dict[Chain, list] = {}
+        for k, pattern in enumerate(patterns):
+            streams = tuple(s for s, on in zip(g.streams, pattern) if on)
+            for cycle in g.topology(streams).cycles:
+                by_cycle.setdefault(cycle, []).append(np.flatnonzero(inverse_idx == k))
+        for cycle, parts in by_cycle.items():
+            t = times[np.sort(np.concatenate(parts))]
+            samples = {i: g.sample_index(i, t) for i, _ in cycle if g.edge(i).kind == "stream"}
+            sigma = [g.edge(i).stream for i in samples]
+            if all(s.sigma_rotation == 0 and s.sigma_translation == 0 for s in sigma):
+                raise InputError(
+                    "dataset.yaml",
+                    f"transforms[{cycle[0][0]}].sigma",
+                    "a non-zero sigma on a stream that closes a cycle "
+                    f"({', '.join(g.name(i) for i, _ in cycle)})",
+                    "zero noise",
+                )
+            label = "loop/" + g.name(cycle[0][0])
+            self.groups.append(Group("loop", cycle, t, samples, label=label))
+
+    # --- layout and noise ------------------------------------------------------------------------
+    def _layout(self):
+        ds = self.ds
+        offset = 0
+        sigma_meas, block_time = [], []
+        for grp in self.groups:
+            grp.offset = offset
+            offset += grp.size
+            m = ROW_DIM[grp.kind]
+            if grp.kind == "loop":
+                s = np.zeros(6)
+            elif grp.kind == "us_point":
+                s = us_point.sigmas(grp.obs.sigma_px, grp.obs.sigma_elevation)
+            elif grp.kind == "us_wire":
+                s = us_wire.sigmas(grp.obs.sigma_px)
+            elif grp.kind == "corner":
+                s = np.full(2, grp.obs.sigma_px)
+            else:
+                s = np.full(3, grp.obs.sigma)
+            sigma_meas.append(np.tile(s, grp.n))
+            block_time.append(np.repeat(grp.t, m))
+            self._group_data(grp)
+        self.n_residuals = offset
+        self.sigma_meas = np.concatenate(sigma_meas)
+        # Noise blocks: every residual at one time shares that time's stream samples.
+        ticks = np.round(np.concatenate(block_time) / 1e-6).astype(np.int64)
+        _, block_id = np.unique(ticks, return_inverse=True)
+        order = np.argsort(block_id, kind="stable")
+        sizes = np.bincount(block_id)
+        starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+        self.blocks = {}  # block dimension -> (n_blocks, dim) residual indices
+        for d in np.unique(sizes):
+            which = np.flatnonzero(sizes == d)
+            self.blocks[int(d)] = order[starts[which][:, None] + np.arange(d)[None, :]]
+        # Stream noise columns: 6 per stream, GTSAM order (rotation rad, translation m).
+        self.stream_col = {i: POSE_DOF * k for k, i in enumerate(self.graph.streams)}
+        diag = []
+        for i in self.graph.streams:
+            st = self.graph.edge(i).stream
+            diag += [st.sigma_rotation**2] * 3 + [st.sigma_translation**2] * 3
+        self.sigma_delta_sq = np.asarray(diag)
+        self.var_cols = {}
+        col = 0
+        for v in self.variables.values():
+            self.var_cols[v.name] = slice(col, col + v.dim)
+            col += v.dim
+        self.n_params = col
+        del ds
+
+    def _group_data(self, grp: Group):
+        if grp.kind == "loop":
+            return
+        obs, rows = grp.obs, grp.rows
+        target = self.ds.targets[obs.target]
+        if grp.kind in ("us_point", "us_wire", "corner"):
+            grp.data["uv"] = obs.uv[rows]
+        if grp.kind == "us_wire":
+            w = target.wires[obs.wire[rows]]
+            grp.data["a"], grp.data["b"] = w[:, 0], w[:, 1]
+        if grp.kind == "corner":
+            grp.data["p_board"] = target.board_points()[obs.corner[rows]]
+        if grp.kind == "point_pair":
+            grp.data["tip"] = np.broadcast_to(self.ds.sensors[obs.sensor].tip, (grp.n, 3))
+
+    # --- evaluation --------------------------------------------------------------------------
+    def edge_poses(self, grp: Group, values: dict, step):
+        """(R, t) arrays (n,3,3)/(n,3) of one chain step, oriented as walked."""
+        i, fwd = step
+        e = self.graph.edge(i)
+        n = grp.n
+        if e.kind == "stream":
+            idx = grp.samples[i]
+            R, t = e.stream.R[idx], e.stream.p[idx]
+        elif e.kind == "known":
+            R, t = np.broadcast_to(e.R, (n, 3, 3)), np.broadcast_to(e.p, (n, 3))
+        else:
+            R, t = values[self.pose_var_of_edge[i].name]
+            R, t = np.broadcast_to(R, (n, 3, 3)), np.broadcast_to(t, (n, 3))
+        if not fwd:
+            R, t = inverse(R, t)
+        return R, t
+
+    def chain_pose(self, grp: Group, values: dict):
+        """T along the group's chain, and for each step the map from that edge's own right
+        perturbation to the chain's right perturbation (n, 6, 6)."""
+        steps = [self.edge_poses(grp, values, s) for s in grp.chain]
+        n = grp.n
+        R = np.broadcast_to(np.eye(3), (n, 3, 3))
+        t = np.zeros((n, 3))
+        maps = [None] * len(steps)
+        # Suffix products: S_k = E_{k+1} ... E_n.
+        for k in range(len(steps) - 1, -1, -1):
+            Sinv = inverse(R, t)
+            if grp.chain[k][1]:  # forward: T = A X S  ->  eta = Ad(S^-1) xi
+                maps[k] = adjoint(*Sinv)
+            else:  # walked backward: T = A X^-1 S -> eta = -Ad((X^-1 S)^-1) xi
+                ES = compose(steps[k][0], steps[k][1], R, t)
+                maps[k] = -adjoint(*inverse(*ES))
+            R, t = compose(steps[k][0], steps[k][1], R, t)
+        return R, t, maps
+
+    def evaluate(self, values: dict, want_jacobian: bool = True):
+        """Raw (unwhitened) residuals r (M,), J w.r.t. the variables (M, P) and w.r.t. the
+        stream noise (M, 6 * n_streams), and the per-row validity mask."""
+        M = self.n_residuals
+        r = np.zeros(M)
+        J = np.zeros((M, self.n_params))
+        Jd = np.zeros((M, POSE_DOF * len(self.graph.streams)))
+        valid = np.ones(M, bool)
+        for grp in self.groups:
+            R, t, maps = self.chain_pose(grp, values)
+            sl = slice(grp.offset, grp.offset + grp.size)
+            m = ROW_DIM[grp.kind]
+            extra = {}  # variable name -> (n, m, dim) Jacobian
+            if grp.kind == "loop":
+                res, Jp, ok = pose_loop.residual(R, t)
+            elif grp.kind == "us_point":
+                sensor = self.ds.sensors[grp.obs.sensor]
+                s_name = f"pixel_spacing/{grp.obs.sensor}"
+                spacing = values[s_name] if sensor.pixel_spacing is None else sensor.pixel_spacing
+                p_name = f"points/{grp.obs.target}"
+                target = self.ds.targets[grp.obs.target]
+                p = values[p_name] if target.position is None else target.position
+                res, Jp, Jpt, Js, ok = us_point.residual(
+                    R, t, np.broadcast_to(p, (grp.n, 3)), grp.data["uv"], spacing
+                )
+                if sensor.pixel_spacing is None:
+                    extra[s_name] = Js
+                if target.position is None:
+                    extra[p_name] = Jpt
+            elif grp.kind == "us_wire":
+                sensor = self.ds.sensors[grp.obs.sensor]
+                s_name = f"pixel_spacing/{grp.obs.sensor}"
+                spacing = values[s_name] if sensor.pixel_spacing is None else sensor.pixel_spacing
+                res, Jp, Js, ok = us_wire.residual(
+                    R, t, grp.data["a"], grp.data["b"], grp.data["uv"], spacing
+                )
+                if sensor.pixel_spacing is None:
+                    extra[s_name] = Js
+            elif grp.kind == "corner":
+                sensor = self.ds.sensors[grp.obs.sensor]
+                k_name = f"intrinsics/{grp.obs.sensor}"
+                K = values[k_name] if sensor.intrinsics is None else sensor.intrinsics
+                res, Jp, JK, ok = camera_corner.residual(
+                    R, t, grp.data["p_board"], grp.data["uv"], K
+                )
+                if sensor.intrinsics is None:
+                    extra[k_name] = JK
+            else:  # point_pair: pointer tip (sensor frame) and target point coincide
+                target = self.ds.targets[grp.obs.target]
+                p_name = f"points/{grp.obs.target}"
+                p = values[p_name] if target.position is None else target.position
+                res, Jp, Jpb, _, ok = point_pair.residual(
+                    R, t, np.broadcast_to(p, (grp.n, 3)), grp.data["tip"]
+                )
+                if target.position is None:
+                    extra[p_name] = Jpb
+            r[sl] = res.reshape(-1)
+            valid[sl] = np.repeat(ok, m)
+            if not want_jacobian:
+                continue
+            for (i, _), Mk in zip(grp.chain, maps):
+                Jk = (Jp @ Mk).reshape(-1, POSE_DOF)
+                e = self.graph.edge(i)
+                if e.kind == "unknown":
+                    J[sl, self.var_cols[self.pose_var_of_edge[i].name]] += Jk
+                elif e.kind == "stream":
+                    c = self.stream_col[i]
+                    Jd[sl, c : c + POSE_DOF] += Jk  # sign irrelevant: enters as J Sigma J^T
+            for name, Jx in extra.items():
+                J[sl, self.var_cols[name]] += Jx.reshape(-1, self.variables[name].dim)
+        return r, J, Jd, valid
+
+    def whiten(self, r, J, Jd):
+        """Whiten per noise block: L_b^-1 r_b, L_b^-1 J_b with L_b L_b^T = Sigma_b."""
+        rw = np.empty_like(r)
+        Jw = np.empty_like(J)
+        var = self.sigma_meas**2
+        for d, idx in self.blocks.items():
+            Jdb = Jd[idx]  # (nb, d, S6)
+            S = np.einsum("bik,k,bjk->bij", Jdb, self.sigma_delta_sq, Jdb)
+            S[:, np.arange(d), np.arange(d)] += var[idx]
+            L = _cholesky(S)
+            rhs = np.concatenate([r[idx][..., None], J[idx]], axis=2)
+            sol = np.linalg.solve(L, rhs)
+            rw[idx] = sol[..., 0]
+            Jw[idx] = sol[..., 1:]
+        return rw, Jw
+
+    def residual_std(self, values):
+        """Marginal std of each raw residual (measurement and stream noise), for reporting."""
+        r, J, Jd, _ = self.evaluate(values)
+        var = self.sigma_meas**2 + np.einsum("ik,k,ik->i", Jd, self.sigma_delta_sq, Jd)
+        return r, np.sqrt(var)
+
+
+def _cholesky(S):
+    try:
+        return np.linalg.cholesky(S)
+    except np.linalg.LinAlgError:
+        d = S.shape[-1]
+        scale = np.maximum(np.einsum("bii->b", S) / d, 1e-30)
+        return np.linalg.cholesky(S + (CHOLESKY_JITTER * scale)[:, None, None] * np.eye(d))
+
+
+# --- GTSAM glue --------------------------------------------------------------------------------
+
+
+def read_values(problem: Problem, values: gtsam.Values) -> dict:
+    out = {}
+    for v in problem.variables.values():
+        if v.kind == "pose":
+            P = values.atPose3(v.key)
+            out[v.name] = (P.rotation().matrix(), P.translation())
+        else:
+            out[v.name] = np.asarray(values.atVector(v.key), dtype=float)
+    return out
+
+
+def write_values(problem: Problem, init: dict) -> gtsam.Values:
+    values = gtsam.Values()
+    for v in problem.variables.values():
+        x = init[v.name]
+        if v.kind == "pose":
+            values.insert(v.key, gtsam.Pose3(gtsam.Rot3(np.asarray(x[0])), np.asarray(x[1])))
+        else:
+            values.insert(v.key, np.asarray(x, dtype=float).reshape(-1))
+    return values
+
+
+def make_factor(problem: Problem) -> gtsam.CustomFactor:
+    """One batched factor over every residual of the problem (whitened inside)."""
+    keys = [v.key for v in problem.variables.values()]
+    cols = [problem.var_cols[v.name] for v in problem.variables.values()]
+
+    def error_func(this, values, H):
+        x = read_values(problem, values)
+        r, J, Jd, _ = problem.evaluate(x, want_jacobian=True)
+        rw, Jw = problem.whiten(r, J, Jd)
+        if H is not None:
+            for k, c in enumerate(cols):
+                H[k] = np.ascontiguousarray(Jw[:, c])
+        return rw
+
+    noise = gtsam.noiseModel.Unit.Create(problem.n_residuals)
+    return gtsam.CustomFactor(noise, keys, error_func)

@@ -1,0 +1,155 @@
+"""``factorcal-result/1``: the result file (DESIGN §7), written atomically in the dataset's unit."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import yaml
+from scipy.spatial.transform import Rotation
+
+from .lie import to_matrix
+
+RESULT_FORMAT = "factorcal-result/1"
+INTRINSIC_NAMES = ("fx", "fy", "cx", "cy")
+DIST_NAMES = ("k1", "k2", "p1", "p2", "k3")
+
+
+#: Significant digits written for every number (far below any uncertainty, short to read).
+SIGNIFICANT_DIGITS = 12
+
+
+def _f(x) -> float:
+    return float(f"{float(x):.{SIGNIFICANT_DIGITS}g}")
+
+
+def _list(a):
+    a = np.asarray(a, dtype=float)
+    if a.ndim == 0:
+        return _f(a)
+    return [_list(x) for x in a]
+
+
+def pose_entry(R, t, cov, scale):
+    """One transform: value, std in parent axes / child axes, and covariance in file units."""
+    to_unit = 1.0 / scale
+    S = np.diag([1.0] * 3 + [to_unit] * 3)
+    cov_u = S @ cov @ S
+    t_u = np.asarray(t) * to_unit
+    q = Rotation.from_matrix(R).as_quat()  # x, y, z, w
+    q = np.array([q[3], q[0], q[1], q[2]])
+    if q[0] < 0:
+        q = -q
+    # T * Exp([w; v]) moves the origin by R v (first order): std in the parent's axes.
+    cov_t_parent = R @ cov_u[3:, 3:] @ R.T
+    return {
+        "matrix": _list(to_matrix(R, t_u)),
+        "translation": _list(t_u),
+        "quaternion_wxyz": _list(q),
+        "std_translation": _list(np.sqrt(np.diag(cov_t_parent))),
+        "std_rotation_deg": _list(np.degrees(np.sqrt(np.diag(cov_u[:3, :3])))),
+        "covariance": _list(cov_u),
+    }
+
+
+def result_document(solution) -> dict:
+    problem = solution.problem
+    ds = problem.ds
+    scale = ds.scale
+    unit = ds.length_unit
+    doc: dict = {"format": RESULT_FORMAT, "length_unit": unit}
+    doc["covariance_convention"] = (
+        f"delta in T = T_est * Exp(delta), GTSAM order [rot_x, rot_y, rot_z (rad), "
+        f"t_x, t_y, t_z ({unit})], child-frame axes"
+    )
+    transforms, spacing, intrinsics, points = {}, {}, {}, {}
+    for v in problem.variables.values():
+        x, cov = solution.values[v.name], solution.covariance[v.name]
+        std = np.sqrt(np.diag(cov))
+        if v.kind == "pose":
+            transforms[v.name] = pose_entry(x[0], x[1], cov, scale)
+        elif v.kind == "spacing":
+            spacing[v.ref] = {"value": _list(x / scale), "std": _list(std / scale)}
+        elif v.kind == "point":
+            points[v.ref] = {"value": _list(x / scale), "std": _list(std / scale)}
+        elif v.kind == "intrinsics":
+            entry = {n: _f(x[k]) for k, n in enumerate(INTRINSIC_NAMES)}
+            entry["dist"] = _list(x[4:])
+            entry["std"] = {n: _f(std[k]) for k, n in enumerate(INTRINSIC_NAMES)}
+            entry["std"]["dist"] = _list(std[4:])
+            intrinsics[v.ref] = entry
+    doc["transforms"] = transforms
+    if spacing:
+        doc["pixel_spacing"] = spacing
+    if intrinsics:
+        doc["intrinsics"] = intrinsics
+    if points:
+        doc["points"] = points
+    residuals = {}
+    for label, s in solution.residuals.items():
+        e = {"kind": s["kind"], "name": s["name"], "count": int(s["count"])}
+        if "rms_px" in s:
+            e["rms"] = _f(s["rms_px"])
+            e["unit"] = "px"
+        if "rms_elevation" in s:
+            e["rms_elevation"] = _f(s["rms_elevation"] / scale)
+        if s["kind"] == "point_pair":
+            e["rms"] = _f(s["rms_length"] / scale)
+            e["unit"] = unit
+        if s["kind"] == "loop":
+            e["rms"] = _f(s["rms_length"] / scale)
+            e["unit"] = unit
+            e["rms_rotation_deg"] = _f(np.degrees(s["rms_rotation_rad"]))
+        e["rms_whitened"] = _f(s["rms_whitened"])
+        e["downweighted"] = 0
+        residuals[label] = e
+    doc["residuals"] = residuals
+    doc["fit"] = {
+        "chi2": _f(solution.chi2),
+        "dof": int(solution.dof),
+        "iterations": int(solution.iterations),
+    }
+    doc["warnings"] = list(solution.warnings)
+    return doc
+
+
+class _Dumper(yaml.SafeDumper):
+    pass
+
+
+def _repr_list(dumper, data):
+    # vectors on one line; a matrix as one flow row per line
+    flow = all(not isinstance(x, (dict, list)) for x in data)
+    return dumper.represent_sequence("tag:yaml.org,2002:seq", data, flow_style=flow)
+
+
+_Dumper.add_representer(list, _repr_list)
+
+
+def dump_yaml(doc: dict) -> str:
+    return yaml.dump(doc, Dumper=_Dumper, sort_keys=False, width=1000)
+
+
+def write_atomic(path: Path, text: str) -> None:
+    """Write via a temporary file in the same folder and rename: never a half file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def write_result(solution, out_dir) -> Path:
+    path = Path(out_dir) / "result.yaml"
+    write_atomic(path, dump_yaml(result_document(solution)))
+    return path

@@ -1,0 +1,523 @@
+"""Tests of the factorcal-dataset/1 loader: SI values out, one clear InputError for bad input."""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from factorcal.dataset import QUAT_NORM_TOL, load_dataset, quat_wxyz_to_matrix
+from factorcal.errors import InputError
+
+S = math.sqrt(0.5)
+
+
+# --------------------------------------------------------------------------------------------
+# a small dataset, written by hand in either unit
+# --------------------------------------------------------------------------------------------
+
+
+def dataset_files(unit: str = "mm", quat_cols: str = "qw,qx,qy,qz") -> tuple[str, dict[str, str]]:
+    """dataset.yaml text and the CSV files of one small cell, lengths given in `unit`."""
+    f = 1.0 if unit == "mm" else 1e-3
+
+    def L(x: float) -> str:  # a length in mm, written in the dataset's unit
+        return f"{x * f:.12g}"
+
+    yml = f"""\
+format: factorcal-dataset/1
+length_unit: {unit}
+name: test cell
+description: a small hand-written dataset
+transforms:
+  - {{parent: base, child: flange, stream: robot.csv,
+     sigma: {{translation: {L(0.05)}, rotation_deg: 0.01}}}}
+  - {{parent: flange, child: image, unknown: true}}
+  - {{parent: base, child: phantom, unknown: true}}
+  - {{parent: phantom, child: wires,
+     value: {{translation: [{L(10)}, {L(20)}, {L(30)}], quaternion_wxyz: [0.707107, 0, 0, 0.707107]}}}}
+  - {{parent: flange, child: camera, unknown: true}}
+  - {{parent: base, child: board, unknown: true}}
+  - parent: base
+    child: tip_frame
+    value:
+      matrix:
+        - [0, -1, 0, {L(1)}]
+        - [1, 0, 0, {L(2)}]
+        - [0, 0, 1, {L(3)}]
+        - [0, 0, 0, 1]
+sensors:
+  us: {{kind: ultrasound, frame: image, pixel_spacing: [{L(0.1)}, {L(0.2)}]}}
+  cam: {{kind: camera, frame: camera, model: opencv5, image_size: [640, 480],
+        intrinsics: {{fx: 800, fy: 810, cx: 320, cy: 240, dist: [0.1, -0.2, 0.001, 0.002]}}}}
+  tip1: {{kind: pointer, frame: tip_frame, tip: [0, 0, {L(100)}]}}
+targets:
+  cross: {{kind: point, frame: base}}
+  zph: {{kind: wires, frame: wires, wires: [[[0, 0, 0], [0, 0, {L(50)}]],
+                                          [[{L(10)}, 0, 0], [{L(10)}, 0, {L(50)}]]]}}
+  board: {{kind: checkerboard, frame: board, rows: 3, cols: 4, square: {L(25)}}}
+  pin: {{kind: point, frame: base, position: [{L(1)}, {L(2)}, {L(3)}]}}
+observations:
+  - {{sensor: us, target: cross, file: us_points.csv, sigma_px: 0.5}}
+  - {{sensor: us, target: zph, file: us_wires.csv, sigma_px: 0.5, sigma_elevation: {L(2)}}}
+  - {{sensor: cam, target: board, file: corners.csv, sigma_px: 0.3}}
+  - {{sensor: tip1, target: pin, file: touches.csv, sigma: {L(0.2)}}}
+"""
+    # robot poses (x, y, z in mm; quaternion wxyz), rows deliberately out of time order
+    poses = [
+        (2.0, (100.0, 200.0, 300.0), (S, 0.0, 0.0, S)),  # 90 deg about z
+        (0.0, (0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0)),
+        (1.0, (-5.5, 4.25, 1000.0), (0.5, 0.5, 0.5, 0.5)),  # 120 deg about (1,1,1)
+    ]
+    names = quat_cols.split(",")
+    pos = {"qw": 0, "qx": 1, "qy": 2, "qz": 3}
+    robot = [f"t,x,y,z,{quat_cols},status"]
+    for t, (x, y, z), q in poses:
+        qs = ",".join(f"{q[pos[n]]:.6f}" for n in names)
+        robot.append(f"{t},{L(x)},{L(y)},{L(z)},{qs},ok")
+    files = {
+        "robot.csv": "\n".join(robot) + "\n",
+        "us_points.csv": "t,u,v\n0,100.5,200.25\n1,101,201\n",
+        "us_wires.csv": "t,u,v,wire,score\n0,10,20,0,0.9\n0,30,20,1,0.8\n1,11,21,1,0.7\n",
+        "corners.csv": "t,corner,u,v\n0,0,100,100\n0,11,300,200\n2,5,150,160\n",
+        "touches.csv": "t\n0\n2\n",
+    }
+    return yml, files
+
+
+def write(root: Path, yml: str, files: dict[str, str | bytes]) -> Path:
+    root.mkdir(parents=True, exist_ok=True)
+    (root / "dataset.yaml").write_text(yml)
+    for name, text in files.items():
+        if isinstance(text, bytes):
+            (root / name).write_bytes(text)
+        else:
+            (root / name).write_text(text)
+    return root
+
+
+# --------------------------------------------------------------------------------------------
+# values
+# --------------------------------------------------------------------------------------------
+
+
+def test_values_come_out_in_si(tmp_path):
+    ds = load_dataset(write(tmp_path, *dataset_files("mm")))
+    assert ds.length_unit == "mm" and ds.scale == 1e-3
+    assert ds.name == "test cell"
+    assert [e.kind for e in ds.edges] == ["stream", "unknown", "unknown", "known", "unknown",
+                                          "unknown", "known"]
+    assert [e.index for e in ds.edges] == list(range(7))
+    robot = ds.edges[0].stream
+    assert robot.file == "robot.csv"
+    np.testing.assert_array_equal(robot.t, [0.0, 1.0, 2.0])  # sorted
+    np.testing.assert_allclose(robot.p, [[0, 0, 0], [-5.5e-3, 4.25e-3, 1.0], [0.1, 0.2, 0.3]])
+    np.testing.assert_allclose(robot.R[0], np.eye(3))
+    np.testing.assert_allclose(robot.R[2], [[0, -1, 0], [1, 0, 0], [0, 0, 1]], atol=1e-12)
+    np.testing.assert_allclose(robot.R[1], [[0, 0, 1], [1, 0, 0], [0, 1, 0]], atol=1e-12)
+    assert robot.t.dtype == robot.R.dtype == robot.p.dtype == np.float64
+    assert robot.sigma_translation == pytest.approx(0.05e-3)
+    assert robot.sigma_rotation == pytest.approx(math.radians(0.01))
+    wires_edge = ds.edges[3]
+    assert (wires_edge.parent, wires_edge.child) == ("phantom", "wires")
+    np.testing.assert_allclose(wires_edge.p, [0.01, 0.02, 0.03])
+    np.testing.assert_allclose(wires_edge.R, [[0, -1, 0], [1, 0, 0], [0, 0, 1]], atol=1e-12)
+    np.testing.assert_allclose(ds.edges[6].R, [[0, -1, 0], [1, 0, 0], [0, 0, 1]])
+    np.testing.assert_allclose(ds.edges[6].p, [1e-3, 2e-3, 3e-3])
+    assert ds.edges[1].stream is None and ds.edges[1].R is None and ds.edges[1].p is None
+
+    us, cam, tip = ds.sensors["us"], ds.sensors["cam"], ds.sensors["tip1"]
+    np.testing.assert_allclose(us.pixel_spacing, [1e-4, 2e-4])
+    np.testing.assert_allclose(cam.intrinsics, [800, 810, 320, 240, 0.1, -0.2, 0.001, 0.002, 0])
+    assert cam.image_size == (640, 480) and us.image_size is None
+    np.testing.assert_allclose(tip.tip, [0, 0, 0.1])
+
+    zph, board, pin = ds.targets["zph"], ds.targets["board"], ds.targets["pin"]
+    assert ds.targets["cross"].position is None
+    np.testing.assert_allclose(pin.position, [1e-3, 2e-3, 3e-3])
+    assert zph.wires.shape == (2, 2, 3)
+    np.testing.assert_allclose(zph.wires[1], [[0.01, 0, 0], [0.01, 0, 0.05]])
+    assert (board.rows, board.cols, board.square) == (3, 4, pytest.approx(0.025))
+    pts = board.board_points()
+    assert pts.shape == (12, 3)
+    np.testing.assert_allclose(pts[5], [0.025, 0.025, 0])  # j = 5 = 1*4 + 1
+    np.testing.assert_allclose(pts[11], [0.075, 0.05, 0])
+
+    o_pt, o_w, o_c, o_pp = ds.observations
+    assert [o.kind for o in ds.observations] == ["us_point", "us_wire", "corner", "point_pair"]
+    np.testing.assert_allclose(o_pt.uv, [[100.5, 200.25], [101, 201]])
+    assert o_pt.sigma_px == 0.5 and o_pt.sigma_elevation == pytest.approx(1e-3)
+    assert o_w.sigma_elevation == pytest.approx(2e-3)
+    np.testing.assert_array_equal(o_w.wire, [0, 1, 1])
+    np.testing.assert_array_equal(o_w.line, [2, 3, 4])
+    np.testing.assert_array_equal(o_c.corner, [0, 11, 5])
+    assert o_c.wire is None and o_w.corner is None
+    assert o_pp.uv is None and o_pp.sigma == pytest.approx(2e-4)
+    np.testing.assert_array_equal(o_pp.t, [0, 2])
+    assert ds.to_unit(0.025) == pytest.approx(25.0)
+    assert ds.edge_between("image", "flange") is ds.edges[1]
+
+
+def test_quaternions_match_scipy():
+    Rotation = pytest.importorskip("scipy.spatial.transform").Rotation
+    rng = np.random.default_rng(1)
+    q = rng.normal(size=(50, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    np.testing.assert_allclose(quat_wxyz_to_matrix(q),
+                               Rotation.from_quat(q[:, [1, 2, 3, 0]]).as_matrix(), atol=1e-12)
+
+
+def test_mm_and_m_give_the_same_si(tmp_path):
+    a = load_dataset(write(tmp_path / "mm", *dataset_files("mm")))
+    b = load_dataset(write(tmp_path / "m", *dataset_files("m")))
+    assert b.scale == 1.0
+    for ea, eb in zip(a.edges, b.edges):
+        for attr in ("R", "p"):
+            if getattr(ea, attr) is not None:
+                np.testing.assert_allclose(getattr(ea, attr), getattr(eb, attr), rtol=1e-12)
+        if ea.stream is not None:
+            np.testing.assert_allclose(ea.stream.p, eb.stream.p, rtol=1e-12)
+            np.testing.assert_allclose(ea.stream.R, eb.stream.R, rtol=1e-12)
+            assert ea.stream.sigma_translation == pytest.approx(eb.stream.sigma_translation)
+    for n in a.sensors:
+        for attr in ("pixel_spacing", "tip", "intrinsics"):
+            va, vb = getattr(a.sensors[n], attr), getattr(b.sensors[n], attr)
+            assert (va is None) == (vb is None)
+            if va is not None:
+                np.testing.assert_allclose(va, vb, rtol=1e-12)
+    for n in a.targets:
+        for attr in ("position", "wires", "square"):
+            va, vb = getattr(a.targets[n], attr), getattr(b.targets[n], attr)
+            if va is not None:
+                np.testing.assert_allclose(va, vb, rtol=1e-12)
+    for oa, ob in zip(a.observations, b.observations):
+        assert oa.sigma_elevation == pytest.approx(ob.sigma_elevation)
+        assert oa.sigma == pytest.approx(ob.sigma)
+
+
+def test_quaternion_column_order_is_read_by_name(tmp_path):
+    a = load_dataset(write(tmp_path / "a", *dataset_files("mm", "qw,qx,qy,qz")))
+    b = load_dataset(write(tmp_path / "b", *dataset_files("mm", "qx,qy,qz,qw")))
+    c = load_dataset(write(tmp_path / "c", *dataset_files("mm", "qz,qw,qy,qx")))
+    np.testing.assert_array_equal(a.edges[0].stream.R, b.edges[0].stream.R)
+    np.testing.assert_array_equal(a.edges[0].stream.R, c.edges[0].stream.R)
+    assert not np.allclose(a.edges[0].stream.R[1], np.eye(3))
+
+
+def test_unsorted_rows_are_sorted_with_their_poses(tmp_path):
+    yml, files = dataset_files()
+    files["robot.csv"] = ("t,x,y,z,qw,qx,qy,qz\n"
+                          "3,3,0,0,1,0,0,0\n1,1,0,0,0,1,0,0\n2,2,0,0,0,0,1,0\n")
+    robot = load_dataset(write(tmp_path, yml, files)).edges[0].stream
+    np.testing.assert_array_equal(robot.t, [1, 2, 3])
+    np.testing.assert_allclose(robot.p[:, 0], [1e-3, 2e-3, 3e-3])
+    np.testing.assert_allclose(robot.R[0], np.diag([1, -1, -1]))  # 180 deg about x
+    np.testing.assert_allclose(robot.R[1], np.diag([-1, 1, -1]))
+    np.testing.assert_allclose(robot.R[2], np.eye(3))
+
+
+def test_defaults_and_alternative_spellings(tmp_path):
+    yml, files = dataset_files()
+    for old, new in [
+        ("sigma: {translation: 0.05, rotation_deg: 0.01}", "sigma: {translation: 5e-2}"),
+        ("quaternion_wxyz: [0.707107, 0, 0, 0.707107]", "quaternion_xyzw: [0, 0, 0.707107, 0.707107]"),
+        ("tip: [0, 0, 100]", "tip: [0, 0, 100]}\n  tip2: {kind: pointer, frame: base"),
+        ("intrinsics: {fx: 800, fy: 810, cx: 320, cy: 240, dist: [0.1, -0.2, 0.001, 0.002]}",
+         "intrinsics: unknown"),
+        ("pixel_spacing: [0.1, 0.2]", "pixel_spacing: unknown"),
+    ]:
+        assert old in yml, old
+        yml = yml.replace(old, new)
+    ds = load_dataset(write(tmp_path, yml, files))
+    robot = ds.edges[0].stream
+    assert robot.sigma_translation == pytest.approx(5e-5) and robot.sigma_rotation == 0.0
+    np.testing.assert_allclose(ds.edges[3].R, [[0, -1, 0], [1, 0, 0], [0, 0, 1]], atol=1e-12)
+    np.testing.assert_array_equal(ds.sensors["tip2"].tip, [0, 0, 0])
+    assert ds.sensors["cam"].intrinsics is None and ds.sensors["us"].pixel_spacing is None
+    # the dataset.yaml itself may be given instead of its directory
+    assert len(load_dataset(tmp_path / "dataset.yaml").edges) == 7
+
+
+def test_no_sigma_means_zero(tmp_path):
+    yml, files = dataset_files()
+    yml = yml.replace(",\n     sigma: {translation: 0.05, rotation_deg: 0.01}}", "}")
+    robot = load_dataset(write(tmp_path, yml, files)).edges[0].stream
+    assert robot.sigma_translation == 0.0 and robot.sigma_rotation == 0.0
+
+
+def test_pose_streams_alone_need_no_observations(tmp_path):
+    """A tracker-robot cell (AX = YB): two pose streams, two unknowns, no image observations."""
+    yml = """\
+format: factorcal-dataset/1
+length_unit: m
+transforms:
+  - {parent: base, child: flange, stream: robot.csv}
+  - {parent: tracker, child: marker, stream: tracker.csv}
+  - {parent: base, child: tracker, unknown: true}
+  - {parent: flange, child: marker, unknown: true}
+sensors: {}
+targets: {}
+observations: []
+"""
+    csv_text = "t,x,y,z,qw,qx,qy,qz\n0,0,0,0,1,0,0,0\n1,0.5,0,0,1,0,0,0\n"
+    ds = load_dataset(write(tmp_path, yml, {"robot.csv": csv_text, "tracker.csv": csv_text}))
+    assert ds.observations == [] and ds.sensors == {} and ds.targets == {}
+    assert [e.kind for e in ds.edges] == ["stream", "stream", "unknown", "unknown"]
+    np.testing.assert_allclose(ds.edges[1].stream.p[1], [0.5, 0, 0])
+
+
+def test_ten_thousand_rows_load_fast(tmp_path):
+    yml, files = dataset_files()
+    n = 10_000
+    rng = np.random.default_rng(0)
+    q = rng.normal(size=(n, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    xyz = rng.uniform(-500, 500, size=(n, 3))
+    lines = ["t,x,y,z,qx,qy,qz,qw"]
+    lines += [f"{i * 0.01:.6f},{a:.6f},{b:.6f},{c:.6f},{q1:.6f},{q2:.6f},{q3:.6f},{q0:.6f}"
+              for i, ((a, b, c), (q0, q1, q2, q3)) in enumerate(zip(xyz, q))]
+    files["robot.csv"] = "\n".join(lines) + "\n"
+    files["corners.csv"] = "t,corner,u,v\n" + "".join(
+        f"{i // 12},{i % 12},{100 + i % 7},{200 + i % 5}\n" for i in range(n))
+    root = write(tmp_path, yml, files)
+    t0 = time.perf_counter()
+    ds = load_dataset(root)
+    elapsed = time.perf_counter() - t0
+    assert ds.edges[0].stream.t.shape == (n,) and len(ds.observations[2]) == n
+    np.testing.assert_allclose(ds.edges[0].stream.R[0], quat_wxyz_to_matrix(q[0]), atol=1e-5)
+    assert elapsed < 0.5, elapsed
+
+
+# --------------------------------------------------------------------------------------------
+# bad input: one InputError naming the file and the field
+# --------------------------------------------------------------------------------------------
+
+
+def _y(old: str, new: str):
+    def mutate(yml: str, files: dict) -> str:
+        assert old in yml, old
+        return yml.replace(old, new, 1)
+    return mutate
+
+
+def _csv(name: str, text: str | bytes):
+    def mutate(yml: str, files: dict) -> str:
+        files[name] = text
+        return yml
+    return mutate
+
+
+def _del(name: str):
+    def mutate(yml: str, files: dict) -> str:
+        del files[name]
+        return yml
+    return mutate
+
+
+ROBOT_HEAD = "t,x,y,z,qw,qx,qy,qz\n"
+
+BAD = {
+    # dataset.yaml
+    "malformed yaml": (_y("transforms:\n", "transforms: [\n"), "dataset.yaml", "line "),
+    "yaml bad indentation": (_y("  cross: {kind", " cross: {kind"), "dataset.yaml", "line "),
+    "yaml not a mapping": (lambda y, f: "- just\n- a list\n", "dataset.yaml", "top level"),
+    "empty yaml": (lambda y, f: "", "dataset.yaml", "top level"),
+    "duplicate yaml key": (_y("length_unit: mm\n", "length_unit: mm\nlength_unit: m\n"),
+                           "dataset.yaml", "line 3"),
+    "wrong format": (_y("factorcal-dataset/1", "factorcal-dataset/2"), "dataset.yaml", "format"),
+    "missing format": (_y("format: factorcal-dataset/1\n", ""), "dataset.yaml", "format"),
+    "unknown top key": (_y("name: test cell", "colour: blue"), "dataset.yaml", "colour"),
+    "bad length unit": (_y("length_unit: mm", "length_unit: cm"), "dataset.yaml", "length_unit"),
+    "missing length unit": (_y("length_unit: mm\n", ""), "dataset.yaml", "length_unit"),
+    "empty transforms": (lambda y, f: y[:y.index("transforms:")] + "transforms: []\n"
+                         + y[y.index("sensors:"):], "dataset.yaml", "transforms"),
+    "unknown transform key": (_y("child: image, unknown: true", "child: image, unknown: true, foo: 1"),
+                              "dataset.yaml", "transforms[1].foo"),
+    "unknown: false": (_y("child: image, unknown: true", "child: image, unknown: false"),
+                       "dataset.yaml", "transforms[1].unknown"),
+    "two kinds": (_y("child: image, unknown: true", "child: image, unknown: true, stream: robot.csv"),
+                  "dataset.yaml", "transforms[1]"),
+    "same parent and child": (_y("child: image, unknown: true", "child: flange, unknown: true"),
+                              "dataset.yaml", "transforms[1].child"),
+    "frame pair twice": (_y("{parent: base, child: board, unknown: true}",
+                            "{parent: flange, child: base, unknown: true}"),
+                         "dataset.yaml", "transforms[5]"),
+    "frame not a string": (_y("parent: flange, child: image", "parent: 3, child: image"),
+                           "dataset.yaml", "transforms[1].parent"),
+    "negative sigma": (_y("translation: 0.05", "translation: -0.05"),
+                       "dataset.yaml", "transforms[0].sigma.translation"),
+    "nan sigma": (_y("rotation_deg: 0.01", "rotation_deg: .nan"),
+                  "dataset.yaml", "transforms[0].sigma.rotation_deg"),
+    "sigma as text": (_y("rotation_deg: 0.01", "rotation_deg: small"),
+                      "dataset.yaml", "transforms[0].sigma.rotation_deg"),
+    "unknown sigma key": (_y("rotation_deg: 0.01", "rotation: 0.01"),
+                          "dataset.yaml", "transforms[0].sigma.rotation"),
+    "missing stream file": (_del("robot.csv"), "dataset.yaml", "transforms[0].stream"),
+    "non-unit value quaternion": (_y("[0.707107, 0, 0, 0.707107]", "[0.5, 0, 0, 0.5]"),
+                                  "dataset.yaml", "transforms[3].value.quaternion_wxyz"),
+    "short translation": (_y("translation: [10, 20, 30]", "translation: [10, 20]"),
+                          "dataset.yaml", "transforms[3].value.translation"),
+    "non-rotation matrix": (_y("- [0, -1, 0, 1]", "- [0.1, -1, 0, 1]"),
+                            "dataset.yaml", "transforms[6].value.matrix"),
+    "reflection matrix": (_y("- [0, 0, 1, 3]", "- [0, 0, -1, 3]"),
+                          "dataset.yaml", "transforms[6].value.matrix"),
+    "matrix last row": (_y("- [0, 0, 0, 1]", "- [0, 0, 1, 1]"),
+                        "dataset.yaml", "transforms[6].value.matrix[3]"),
+    "matrix 3 rows": (_y("        - [0, 0, 0, 1]\n", ""), "dataset.yaml", "transforms[6].value.matrix"),
+    "unknown sensor kind": (_y("kind: ultrasound", "kind: sonar"), "dataset.yaml", "sensors.us.kind"),
+    "unknown sensor key": (_y("frame: image,", "frame: image, depth: 5,"),
+                           "dataset.yaml", "sensors.us.depth"),
+    "bad pixel spacing": (_y("pixel_spacing: [0.1, 0.2]", "pixel_spacing: [0.1, 0]"),
+                          "dataset.yaml", "sensors.us.pixel_spacing[1]"),
+    "missing pixel spacing": (_y(", pixel_spacing: [0.1, 0.2]", ""),
+                              "dataset.yaml", "sensors.us.pixel_spacing"),
+    "bad fx": (_y("fx: 800", "fx: -800"), "dataset.yaml", "sensors.cam.intrinsics.fx"),
+    "bad dist length": (_y("dist: [0.1, -0.2, 0.001, 0.002]", "dist: [0.1, -0.2]"),
+                        "dataset.yaml", "sensors.cam.intrinsics.dist"),
+    "bad image size": (_y("image_size: [640, 480]", "image_size: [640.5, 480]"),
+                       "dataset.yaml", "sensors.cam.image_size[0]"),
+    "bad camera model": (_y("model: opencv5", "model: fisheye"), "dataset.yaml", "sensors.cam.model"),
+    "sensor frame not in graph": (_y("frame: image", "frame: imag"), "dataset.yaml", "sensors.us.frame"),
+    "target frame not in graph": (_y("frame: wires, wires", "frame: wire, wires"),
+                                  "dataset.yaml", "targets.zph.frame"),
+    "degenerate wire": (_y("[[0, 0, 0], [0, 0, 50]]", "[[0, 0, 0], [0, 0, 0]]"),
+                        "dataset.yaml", "targets.zph.wires[0]"),
+    "bad board rows": (_y("rows: 3", "rows: 1"), "dataset.yaml", "targets.board.rows"),
+    "bool as number": (_y("square: 25", "square: true"), "dataset.yaml", "targets.board.square"),
+    "target key of other kind": (_y("kind: point, frame: base}", "kind: point, frame: base, rows: 3}"),
+                                 "dataset.yaml", "targets.cross.rows"),
+    "observations not a list": (lambda y, f: y[:y.index("observations:")] + "observations: 3\n",
+                                "dataset.yaml", "observations"),
+    "missing observations": (lambda y, f: y[:y.index("observations:")], "dataset.yaml", "observations"),
+    "unknown sensor referenced": (_y("{sensor: us, target: cross", "{sensor: usb, target: cross"),
+                                  "dataset.yaml", "observations[0].sensor"),
+    "unknown target referenced": (_y("{sensor: us, target: cross", "{sensor: us, target: crosss"),
+                                  "dataset.yaml", "observations[0].target"),
+    "bad sensor/target pairing": (_y("{sensor: us, target: cross", "{sensor: cam, target: cross"),
+                                  "dataset.yaml", "observations[0]"),
+    "missing sigma_px": (_y("file: us_points.csv, sigma_px: 0.5", "file: us_points.csv"),
+                         "dataset.yaml", "observations[0].sigma_px"),
+    "zero sigma_px": (_y("file: us_points.csv, sigma_px: 0.5", "file: us_points.csv, sigma_px: 0"),
+                      "dataset.yaml", "observations[0].sigma_px"),
+    "sigma_elevation on camera": (_y("sigma_px: 0.3", "sigma_px: 0.3, sigma_elevation: 1"),
+                                  "dataset.yaml", "observations[2].sigma_elevation"),
+    "missing observation file": (_del("corners.csv"), "dataset.yaml", "observations[2].file"),
+    # CSV files
+    "missing column": (_csv("robot.csv", "t,x,y,z,qx,qy,qz\n0,0,0,0,0,0,0\n"),
+                       "robot.csv", "line 1, column qw"),
+    "duplicated column": (_csv("robot.csv", "t,x,y,z,qw,qx,qy,qz,x\n0,0,0,0,1,0,0,0,0\n"),
+                          "robot.csv", "line 1, column x"),
+    "empty csv": (_csv("robot.csv", ""), "robot.csv", "line 1"),
+    "header only": (_csv("robot.csv", ROBOT_HEAD), "robot.csv", "line 2"),
+    "nan in csv": (_csv("robot.csv", ROBOT_HEAD + "0,0,0,0,1,0,0,0\n1,nan,0,0,1,0,0,0\n"),
+                   "robot.csv", "line 3, column x"),
+    "inf in csv": (_csv("robot.csv", ROBOT_HEAD + "0,0,0,0,1,0,0,0\n1,0,-inf,0,1,0,0,0\n"),
+                   "robot.csv", "line 3, column y"),
+    "non-number in csv": (_csv("robot.csv", ROBOT_HEAD + "0,0,0,0,1,0,0,0\n1,0,0,0,abc,0,0,0\n"),
+                          "robot.csv", "line 3, column qw"),
+    "empty cell": (_csv("robot.csv", ROBOT_HEAD + "0,0,0,,1,0,0,0\n"), "robot.csv", "line 2, column z"),
+    "short row": (_csv("robot.csv", ROBOT_HEAD + "0,0,0,0,1,0,0,0\n\n1,0,0,0,1,0,0\n"),
+                  "robot.csv", "line 4"),
+    "non-unit quaternion": (_csv("robot.csv", ROBOT_HEAD + "0,0,0,0,1,0,0,0\n1,0,0,0,0.9,0,0,0\n"),
+                            "robot.csv", "line 3, columns qw"),
+    "duplicated timestamp": (_csv("robot.csv", ROBOT_HEAD + "0,0,0,0,1,0,0,0\n1,0,0,0,1,0,0,0\n"
+                                  "2,0,0,0,1,0,0,0\n1,0,0,0,1,0,0,0\n"), "robot.csv", "line 5, column t"),
+    "not utf-8": (_csv("robot.csv", ROBOT_HEAD.encode() + b"0,0,0,0,1,0,0,\xff\n"), "robot.csv", "line 2"),
+    "nul byte": (_csv("robot.csv", ROBOT_HEAD + "0,0,0,0,1,0,0,0\x00\n"), "robot.csv", "line 2"),
+    "wire index out of range": (_csv("us_wires.csv", "t,u,v,wire\n0,10,20,0\n0,30,20,2\n"),
+                                "us_wires.csv", "line 3, column wire"),
+    "wire index not integer": (_csv("us_wires.csv", "t,u,v,wire\n0,10,20,0.5\n"),
+                               "us_wires.csv", "line 2, column wire"),
+    "corner index out of range": (_csv("corners.csv", "t,corner,u,v\n0,12,1,1\n"),
+                                  "corners.csv", "line 2, column corner"),
+    "negative corner index": (_csv("corners.csv", "t,corner,u,v\n0,-1,1,1\n"),
+                              "corners.csv", "line 2, column corner"),
+    "same corner twice": (_csv("corners.csv", "t,corner,u,v\n0,3,1,1\n1,3,1,1\n0,3,2,2\n"),
+                          "corners.csv", "line 4"),
+    "missing u column": (_csv("us_points.csv", "t,uu,v\n0,1,2\n"), "us_points.csv", "line 1, column u"),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD))
+def test_bad_input_names_file_and_field(tmp_path, case):
+    mutate, file, field = BAD[case]
+    yml, files = dataset_files()
+    yml = mutate(yml, files)
+    root = write(tmp_path, yml, files)
+    with pytest.raises(InputError) as info:
+        load_dataset(root)
+    err = info.value
+    msg = str(err)
+    assert err.file == file, msg
+    assert err.field.startswith(field), msg
+    assert msg.startswith(f"{file}: {err.field}: expected "), msg
+    assert "\n" not in msg
+
+
+def test_specific_messages(tmp_path):
+    def error(mutate) -> str:
+        yml, files = dataset_files()
+        root = write(tmp_path / str(len(list(tmp_path.iterdir()))), mutate(yml, files), files)
+        with pytest.raises(InputError) as info:
+            load_dataset(root)
+        return str(info.value)
+
+    assert error(_y("factorcal-dataset/1", "factorcal-dataset/2")) == (
+        "dataset.yaml: format: expected 'factorcal-dataset/1', got 'factorcal-dataset/2'")
+    msg = error(_y("{sensor: us, target: cross", "{sensor: cam, target: cross"))
+    assert "ultrasound+point" in msg and "camera+point" in msg
+    msg = error(_del("robot.csv"))
+    assert "robot.csv" in msg and "does not exist" in msg
+    msg = error(_csv("robot.csv", ROBOT_HEAD + "0,0,0,0,1,0,0,0\n0,0,0,0,1,0,0,0\n"))
+    assert msg.startswith("robot.csv: line 3, column t:") and "line 2" in msg
+    assert str(QUAT_NORM_TOL) in error(_csv("robot.csv", ROBOT_HEAD + "0,0,0,0,2,0,0,0\n"))
+
+
+def test_missing_directory_and_yaml(tmp_path):
+    with pytest.raises(InputError, match="dataset directory"):
+        load_dataset(tmp_path / "nope")
+    with pytest.raises(InputError) as info:
+        load_dataset(tmp_path)
+    assert info.value.file.endswith("dataset.yaml")
+
+
+# --------------------------------------------------------------------------------------------
+# garbage never escapes as anything but InputError
+# --------------------------------------------------------------------------------------------
+
+CSV_ALPHABET = "0123456789.,-+eE \n\r\t\"'tuvxyzqwirecon_ab\x00"
+_garbage = st.one_of(
+    st.binary(max_size=300),
+    st.text(alphabet=CSV_ALPHABET, max_size=300),
+    st.lists(st.text(alphabet="0123456789.-e,n", max_size=30), max_size=8).map(
+        lambda rows: "t,u,v,wire,x,y,z,qw,qx,qy,qz\n" + "\n".join(rows)),
+)
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(name=st.sampled_from(["robot.csv", "us_wires.csv", "corners.csv", "touches.csv"]),
+       content=_garbage)
+def test_garbage_csv_raises_only_input_error(tmp_path, name, content):
+    yml, files = dataset_files()
+    files[name] = content
+    root = write(tmp_path, yml, files)
+    try:
+        load_dataset(root)
+    except InputError as e:
+        assert str(e).startswith(f"{name}: ") and "\n" not in str(e)
+
+
+@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(content=st.one_of(st.binary(max_size=200),
+                         st.text(alphabet="abfmt:-[]{},.0123456789 \n\"'!&*?|>#%@`", max_size=200)))
+def test_garbage_yaml_raises_only_input_error(tmp_path, content):
+    yml, files = dataset_files()
+    root = write(tmp_path, yml, files)
+    (root / "dataset.yaml").write_bytes(content if isinstance(content, bytes) else content.encode())
+    with pytest.raises(InputError):
+        load_dataset(root)
