@@ -10,6 +10,8 @@ Rigs:
     bxp                seed 004: robot-held probe, cross-wire fixed in the base, no tracker.
     crosswire_tracked  seed 002: tracked probe, tracked phantom with a cross-wire at a CAD point.
     zphantom_tracked   seed 002: tracked probe, tracked Z phantom (three N layers 10 mm apart).
+    robotic_us         seed 002's whole cell: robot-held tracked probe, Z phantom; tracker in
+                       the base, marker on the flange, image in the marker, spacing all unknown.
     handeye            seed 004: eye-in-hand camera, 8x6 board of 25 mm, unknown intrinsics.
     dual_robot         seed 003: a camera on each robot, one shared board, T_base1_base2 unknown.
     tracker_robot      seed 002: tracker to robot from tracked marker poses (AX = YB).
@@ -232,18 +234,18 @@ def zphantom_wires_mm():
     return np.array(wires)
 
 
-def rig_zphantom_tracked(rng, seed, n=160):
-    w = RigWriter("zphantom_tracked", seed, rng)
-    spacing = np.array(US_SPACING_MM) * MM
-    R_mi, p_mi = _probe_image_offset(rng, 120.0)
+def _zphantom_sweep(rng, n, R_mi, p_mi):
+    """Seed 002's Z-phantom scan seen from the tracker: the phantom marker pose, the CAD wires
+    registration, the probe marker poses of the sweep and the wire pixels of every frame.
+
+    The probe stays perpendicular to the phantom bottom and sweeps 50 mm along A -> B and back
+    at 2.5 mm/s: image x = wires x, image y (depth) = wires z, elevation = -wires y.
+    """
     R_tp, p_tp = _tracker_scene(rng)
-    # CAD registration of the wires in the phantom marker frame.
-    R_pw = _rot(rng, 3.0)
+    R_pw = _rot(rng, 3.0)  # CAD registration of the wires in the phantom marker frame
     p_pw = np.array([0.02, -0.03, -0.12]) + rng.normal(size=3) * 0.002
     R_tw, p_tw = compose(R_tp, p_tp, R_pw, p_pw)
     wires = zphantom_wires_mm() * MM
-    # The probe stays perpendicular to the phantom bottom and sweeps 50 mm along A -> B and back
-    # (seed 002, 2.5 mm/s): image x = wires x, image y (depth) = wires z, elevation = -wires y.
     R_wi = np.column_stack([[1, 0, 0], [0, 0, 1], [0, -1, 0]]).astype(float)
     s = np.linspace(0.0, 2.0, n, endpoint=False)
     y = 0.010 + 0.050 * np.where(s < 1.0, s, 2.0 - s)
@@ -252,31 +254,81 @@ def rig_zphantom_tracked(rng, seed, n=160):
     R_ti, t_ti = compose(R_tw, p_tw, R_wi_n, origin)
     R_tm, t_tm = compose(R_ti, t_ti, *inverse(R_mi, p_mi))
     t = np.arange(n) * (50e-3 / 2.5e-3 * 2.0 / n)  # timestamps of the 40 s sweep
-    # Intersections of each wire with each image plane, in pixels.
     Ri, ti = inverse(R_wi_n, origin)  # T_image_wires
     rows_t, rows_uv, rows_w = [], [], []
-    for j, (a, b) in enumerate(wires):
+    for j, (a, b) in enumerate(wires):  # where each wire cuts each image plane, in pixels
         a_i = np.einsum("nij,j->ni", Ri, a) + ti
         b_i = np.einsum("nij,j->ni", Ri, b) + ti
         lam = a_i[:, 2] / (a_i[:, 2] - b_i[:, 2])
         q = a_i + lam[:, None] * (b_i - a_i)
         rows_t.append(t)
-        rows_uv.append(q[:, :2] / spacing)
+        rows_uv.append(q[:, :2] / np.array(US_SPACING_MM) / MM)
         rows_w.append(np.full(n, j))
     order = np.lexsort((np.concatenate(rows_w), np.concatenate(rows_t)))
-    t_obs = np.concatenate(rows_t)[order]
-    uv = np.concatenate(rows_uv)[order]
-    wire = np.concatenate(rows_w)[order]
-    w.stream("tracker", "probe_marker", "tracker_probe.csv", t, R_tm, t_tm, TRACKER_SIGMA)
+    obs = (np.concatenate(rows_t)[order], np.concatenate(rows_uv)[order],
+           np.concatenate(rows_w)[order])
+    return {"R_tp": R_tp, "p_tp": p_tp, "R_pw": R_pw, "p_pw": p_pw, "R_tm": R_tm, "t_tm": t_tm,
+            "t": t, "obs": obs}
+
+
+def _zphantom_parts(w: RigWriter, sweep, R_mi, p_mi, t_offset=0.0):
+    n = len(sweep["t"])
+    t = sweep["t"] + t_offset
     w.stream("tracker", "phantom_marker", "tracker_phantom.csv", t,
-             np.broadcast_to(R_tp, (n, 3, 3)), np.broadcast_to(p_tp, (n, 3)), TRACKER_SIGMA)
-    w.known("phantom_marker", "wires", R_pw, p_pw)
+             np.broadcast_to(sweep["R_tp"], (n, 3, 3)), np.broadcast_to(sweep["p_tp"], (n, 3)),
+             TRACKER_SIGMA)
+    w.known("phantom_marker", "wires", sweep["R_pw"], sweep["p_pw"])
     w.unknown("probe_marker", "image", R_mi, p_mi)
-    _us_sensor(w, spacing)
+    _us_sensor(w, np.array(US_SPACING_MM) * MM)
     w.targets["zph"] = {"kind": "wires", "frame": "wires",
                         "wires": zphantom_wires_mm().tolist()}
+    t_obs, uv, wire = sweep["obs"]
     w.observation({"sensor": "us", "target": "zph", "sigma_px": US_SIGMA_PX},
-                  "us_wires.csv", ["t", "u", "v", "wire"], _us_rows(t_obs, uv, rng, wire))
+                  "us_wires.csv", ["t", "u", "v", "wire"],
+                  _us_rows(t_obs + t_offset, uv, w.rng, wire))
+
+
+def rig_zphantom_tracked(rng, seed, n=160):
+    w = RigWriter("zphantom_tracked", seed, rng)
+    R_mi, p_mi = _probe_image_offset(rng, 120.0)
+    sweep = _zphantom_sweep(rng, n, R_mi, p_mi)
+    w.stream("tracker", "probe_marker", "tracker_probe.csv", sweep["t"], sweep["R_tm"],
+             sweep["t_tm"], TRACKER_SIGMA)
+    _zphantom_parts(w, sweep, R_mi, p_mi)
+    return w
+
+
+def rig_robotic_us(rng, seed, n=160, n_robot=30):
+    """Seed 002's whole cell in one graph: a KUKA holds the tracked probe; the tracker in the
+    robot base (T_base_tracker), the marker on the flange, the image in the marker and the pixel
+    spacing are all unknown. The robot first visits n_robot rotated poses (the tracker-to-robot
+    step), then sweeps the Z phantom."""
+    w = RigWriter("robotic_us", seed, rng)
+    R_mi, p_mi = _probe_image_offset(rng, 120.0)
+    sweep = _zphantom_sweep(rng, n, R_mi, p_mi)
+    R_bt = Rotation.from_euler("xyz", [0, 110, 180], degrees=True).as_matrix() @ _rot(rng, 10)
+    p_bt = np.array([1.8, 0.2, 0.6]) + rng.normal(size=3) * 0.05
+    R_fm = _rot(rng, 20.0)
+    p_fm = np.array([0.0, 0.05, 0.08]) + rng.normal(size=3) * 0.01
+    # the sweep as the robot drives it
+    R_bm, t_bm = compose(R_bt, p_bt, sweep["R_tm"], sweep["t_tm"])
+    R_bf_s, t_bf_s = compose(R_bm, t_bm, *inverse(R_fm, p_fm))
+    # before it: rotated poses about the sweep's start (tracker-to-robot step)
+    R_bf_r = np.stack([R_bf_s[0] @ _rot(rng, 30.0) for _ in range(n_robot)])
+    t_bf_r = t_bf_s[0] + rng.uniform(-0.1, 0.1, size=(n_robot, 3))
+    t_r = np.arange(n_robot) * 1.0
+    t_offset = float(n_robot) + 10.0
+    R_bf = np.concatenate([R_bf_r, R_bf_s])
+    t_bf = np.concatenate([t_bf_r, t_bf_s])
+    R_tm_r, t_tm_r = compose(*inverse(R_bt, p_bt), *compose(R_bf_r, t_bf_r, R_fm, p_fm))
+    t_all = np.concatenate([t_r, sweep["t"] + t_offset])
+    w.stream("base", "flange", "robot.csv", t_all, R_bf, t_bf, ROBOT_SIGMA)
+    w.stream("tracker", "probe_marker", "tracker_probe.csv", t_all,
+             np.concatenate([R_tm_r, sweep["R_tm"]]), np.concatenate([t_tm_r, sweep["t_tm"]]),
+             TRACKER_SIGMA)
+    w.unknown("base", "tracker", R_bt, p_bt)
+    w.unknown("flange", "probe_marker", R_fm, p_fm)
+    _zphantom_parts(w, sweep, R_mi, p_mi, t_offset)
     return w
 
 
@@ -432,6 +484,7 @@ RIGS = {
     "bxp": rig_bxp,
     "crosswire_tracked": rig_crosswire_tracked,
     "zphantom_tracked": rig_zphantom_tracked,
+    "robotic_us": rig_robotic_us,
     "handeye": rig_handeye,
     "dual_robot": rig_dual_robot,
     "tracker_robot": rig_tracker_robot,

@@ -1,0 +1,134 @@
+"""The CLI contract: a third party's dataset runs unchanged; bad input ends in exit code 2 with
+one line naming the file and the field; a failed run leaves the previous result intact."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import gtsam
+import numpy as np
+import yaml
+from scipy.spatial.transform import Rotation
+from scipy.stats import chi2
+
+from factorcal.datasets.rigs import simulate
+
+EXIT_BAD_INPUT = 2
+#: No single run may land further from the truth than this tail of its own covariance.
+TAIL_PROBABILITY = 1e-6
+
+
+def run_cli(*args) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "factorcal", *map(str, args)], capture_output=True, text=True
+    )
+
+
+def write_third_party_bxp(d: Path, seed: int = 11):
+    """A BXp recording as an outside lab would write it, with nothing from factorcal: metres,
+    quaternion columns `qx,qy,qz,qw` shuffled among the others, rows not in time order, the
+    probe calibration declared as T_image_flange (child to parent), a CAD cross position."""
+    rng = np.random.default_rng(seed)
+    d.mkdir(parents=True, exist_ok=True)
+    R_fi = Rotation.from_euler("xyz", [92, 3, -2], degrees=True)
+    t_fi = np.array([-0.03, 0.002, 0.15])
+    spacing = np.array([0.0001, 0.00011])
+    p_base = np.array([0.45, -0.05, 0.02])
+    robot_rows, us_rows = [], []
+    sigma_t, sigma_r = 5e-5, np.radians(0.01)
+    for i in range(40):
+        u, v = rng.uniform(100, 540), rng.uniform(100, 400)
+        p_img = np.array([spacing[0] * u, spacing[1] * v, rng.normal() * 5e-4])
+        R_bi = Rotation.from_euler("x", -90, degrees=True) * Rotation.from_rotvec(
+            rng.normal(size=3) * 0.25)
+        t_bi = p_base - R_bi.apply(p_img)
+        R_bf = R_bi * R_fi.inv()
+        t_bf = t_bi - R_bf.apply(t_fi)
+        # robot noise: T_measured = T_true * Exp(delta), small enough to add directly
+        R_m = R_bf * Rotation.from_rotvec(rng.normal(size=3) * sigma_r)
+        t_m = t_bf + R_bf.apply(rng.normal(size=3) * sigma_t)
+        q = R_m.as_quat()  # x, y, z, w
+        robot_rows.append(f"{q[0]:.12f},{i * 0.5:.3f},{q[1]:.12f},{t_m[0]:.9f},{q[2]:.12f},"
+                          f"{t_m[1]:.9f},{q[3]:.12f},{t_m[2]:.9f}")
+        us_rows.append(f"{i * 0.5:.3f},{u + rng.normal() * 0.5:.3f},{v + rng.normal() * 0.5:.3f}")
+    order = rng.permutation(len(robot_rows))
+    (d / "kinematics.csv").write_text(
+        "qx,t,qy,x,qz,y,qw,z\n" + "\n".join(robot_rows[k] for k in order) + "\n")
+    (d / "fiducials.csv").write_text("t,u,v\n" + "\n".join(us_rows) + "\n")
+    (d / "dataset.yaml").write_text(f"""\
+format: factorcal-dataset/1
+length_unit: m
+transforms:
+  - {{parent: base, child: flange, stream: kinematics.csv,
+     sigma: {{translation: {sigma_t}, rotation_deg: 0.01}}}}
+  - {{parent: image, child: flange, unknown: true}}
+sensors:
+  probe: {{kind: ultrasound, frame: image, pixel_spacing: unknown}}
+targets:
+  xwire: {{kind: point, frame: base, position: [{p_base[0]}, {p_base[1]}, {p_base[2]}]}}
+observations:
+  - {{sensor: probe, target: xwire, file: fiducials.csv, sigma_px: 0.5, sigma_elevation: 0.0005}}
+""")
+    R_if = R_fi.inv()
+    return R_if.as_matrix(), -R_if.apply(t_fi), spacing
+
+
+def test_third_party_dataset_runs_unchanged(tmp_path):
+    R_true, t_true, spacing_true = write_third_party_bxp(tmp_path / "lab")
+    out = tmp_path / "out"
+    proc = run_cli("calibrate", tmp_path / "lab", "--out", out)
+    assert proc.returncode == 0, proc.stderr
+    result = yaml.safe_load((out / "result.yaml").read_text())
+    assert result["format"] == "factorcal-result/1" and result["length_unit"] == "m"
+    entry = result["transforms"]["T_image_flange"]  # in the direction the dataset declared
+    T_est = gtsam.Pose3(np.asarray(entry["matrix"], float))
+    err = gtsam.Pose3.Logmap(T_est.between(gtsam.Pose3(gtsam.Rot3(R_true), t_true)))
+    cov = np.asarray(entry["covariance"])
+    assert err @ np.linalg.solve(cov, err) < chi2.ppf(1 - TAIL_PROBABILITY, 6)
+    sp = result["pixel_spacing"]["probe"]
+    z = (np.asarray(sp["value"]) - spacing_true) / np.asarray(sp["std"])
+    assert np.all(np.abs(z) < 5.5)
+
+
+def test_bad_input_exit_2_one_line_and_previous_result_intact(tmp_path):
+    simulate("bxp", tmp_path / "ds", seed=0)
+    out = tmp_path / "out"
+    assert run_cli("calibrate", tmp_path / "ds", "--out", out).returncode == 0
+    before = (out / "result.yaml").read_bytes()
+    # break one quaternion in the robot stream: line 3 of robot.csv
+    csv = tmp_path / "ds" / "robot.csv"
+    lines = csv.read_text().splitlines()
+    cells = lines[2].split(",")
+    cells[4] = "0.2"  # qw
+    lines[2] = ",".join(cells)
+    csv.write_text("\n".join(lines) + "\n")
+    proc = run_cli("calibrate", tmp_path / "ds", "--out", out)
+    assert proc.returncode == EXIT_BAD_INPUT
+    msg = proc.stderr.strip().splitlines()
+    assert len(msg) == 1 and "Traceback" not in proc.stderr
+    assert "robot.csv" in msg[0] and "line 3" in msg[0]
+    assert (out / "result.yaml").read_bytes() == before
+    assert sorted(p.name for p in out.iterdir()) == ["result.yaml"]  # no temporary left
+
+
+def test_observation_without_stream_sample_is_refused(tmp_path):
+    simulate("bxp", tmp_path, seed=0)
+    obs = tmp_path / "us_points.csv"
+    lines = obs.read_text().splitlines()
+    cells = lines[4].split(",")
+    cells[0] = "3.5"  # robot samples are at whole seconds
+    lines[4] = ",".join(cells)
+    obs.write_text("\n".join(lines) + "\n")
+    proc = run_cli("calibrate", tmp_path, "--out", tmp_path / "out")
+    assert proc.returncode == EXIT_BAD_INPUT
+    line = proc.stderr.strip()
+    assert "us_points.csv" in line and "line 5" in line and "robot.csv" in line
+    assert not (tmp_path / "out" / "result.yaml").exists()
+
+
+def test_unknown_rig_is_refused(tmp_path):
+    proc = run_cli("simulate", "no_such_rig", tmp_path)
+    assert proc.returncode == EXIT_BAD_INPUT
+    assert "bxp" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1

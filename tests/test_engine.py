@@ -1,0 +1,191 @@
+"""The engine's assembled problem: chain Jacobians, stream-noise Jacobians, and the equivalence
+of block whitening with explicit per-sample pose variables."""
+
+from __future__ import annotations
+
+import copy
+
+import gtsam
+import numpy as np
+import pytest
+import yaml
+from scipy.stats import chi2
+
+from factorcal.dataset import load_dataset
+from factorcal.datasets.rigs import RIGS, simulate
+from factorcal.engine import Problem
+from factorcal.factors import us_point
+from factorcal.initialize import initial_values
+from factorcal.lie import compose, inverse, pose_exp
+from factorcal.solve import calibrate
+
+#: Central differences with this step (rad / m, or relative for vectors).
+FD_STEP = 1e-6
+#: Relative error allowed between analytic and numerical Jacobian columns.
+JACOBIAN_RTOL = 1e-5
+#: Block whitening vs per-sample pose variables: relative covariance difference, and estimate
+#: difference in units of sigma (they differ only by second-order terms).
+EQUIVALENCE_COV_RTOL = 0.02
+EQUIVALENCE_EST_SIGMA = 0.05
+
+
+def _perturbed(x, v, c, eps):
+    out = dict(x)
+    if v.kind == "pose":
+        e = np.zeros(6)
+        e[c] = eps
+        out[v.name] = compose(*x[v.name], *pose_exp(e))
+    else:
+        e = np.zeros(v.dim)
+        e[c] = eps
+        out[v.name] = x[v.name] + e
+    return out
+
+
+@pytest.mark.parametrize("rig", sorted(RIGS))
+def test_problem_jacobian_matches_central_differences(tmp_path, rig):
+    """Every variable's columns, through chains walked forward and backward."""
+    simulate(rig, tmp_path, seed=3)
+    problem = Problem(load_dataset(tmp_path))
+    x = initial_values(problem)
+    rng = np.random.default_rng(7)
+    # move away from the (near-zero residual) initial point, not only at identity
+    for v in problem.variables.values():
+        if v.kind == "pose":
+            x[v.name] = compose(*x[v.name], *pose_exp(rng.normal(size=6) * 1e-2))
+        else:
+            x[v.name] = x[v.name] * (1 + rng.normal(size=v.dim) * 1e-3)
+    r, J, _, _ = problem.evaluate(x)
+    for v in problem.variables.values():
+        for c in range(v.dim):
+            eps = FD_STEP if v.kind == "pose" else FD_STEP * max(abs(x[v.name][c]), 1e-3)
+            rp = problem.evaluate(_perturbed(x, v, c, eps), want_jacobian=False)[0]
+            rm = problem.evaluate(_perturbed(x, v, c, -eps), want_jacobian=False)[0]
+            num = (rp - rm) / (2 * eps)
+            an = J[:, problem.var_cols[v.name]][:, c]
+            err = np.linalg.norm(num - an) / max(np.linalg.norm(an), 1e-12)
+            assert err < JACOBIAN_RTOL, f"{rig} {v.name}[{c}]: relative error {err:.2e}"
+
+
+@pytest.mark.parametrize("rig", ["tracker_robot", "dual_robot", "crosswire_tracked"])
+def test_stream_noise_jacobian_matches_perturbed_streams(tmp_path, rig):
+    """J_delta predicts how the residuals move when every stream sample is perturbed."""
+    simulate(rig, tmp_path, seed=4)
+    ds = load_dataset(tmp_path)
+    problem = Problem(ds)
+    x = initial_values(problem)
+    r, _, Jd, _ = problem.evaluate(x)
+    rng = np.random.default_rng(1)
+    ds2 = copy.deepcopy(ds)
+    deltas = []
+    for e in ds2.edges:
+        if e.kind == "stream":
+            d = rng.normal(size=6) * FD_STEP
+            deltas.append(d)
+            st = e.stream
+            st.R, st.p = compose(st.R, st.p, *pose_exp(np.broadcast_to(d, (len(st.t), 6))))
+    r2 = Problem(ds2).evaluate(x, want_jacobian=False)[0]
+    pred = Jd @ np.concatenate(deltas)
+    assert np.linalg.norm((r2 - r) - pred) < JACOBIAN_RTOL * np.linalg.norm(r2 - r)
+
+
+def _per_sample_reference(ds, init):
+    """bxp with one Pose3 variable per robot sample (prior = the measurement, the stream's sigma)
+    and one US-point factor per row: the exact joint model the block whitening stands for."""
+    edge = next(e for e in ds.edges if e.kind == "stream")
+    st = edge.stream
+    obs = ds.observations[0]
+    sensor_sigma = us_point.sigmas(obs.sigma_px, obs.sigma_elevation)
+    X, S, P = 0, 1, 2
+    graph = gtsam.NonlinearFactorGraph()
+    values = gtsam.Values()
+    R0, t0 = init["T_flange_image"]
+    values.insert(X, gtsam.Pose3(gtsam.Rot3(R0), t0))
+    values.insert(S, np.asarray(init["pixel_spacing/us"]))
+    values.insert(P, np.asarray(init["points/cross"]))
+    prior_noise = gtsam.noiseModel.Diagonal.Sigmas(
+        np.array([st.sigma_rotation] * 3 + [st.sigma_translation] * 3)
+    )
+    us_noise = gtsam.noiseModel.Diagonal.Sigmas(sensor_sigma)
+
+    def residual(pose_f, pose_x, s, p, uv):
+        # T_image_base = (T_base_flange * T_flange_image)^-1
+        T = pose_f.compose(pose_x).inverse()
+        R, t = T.rotation().matrix()[None], T.translation()[None]
+        return us_point.residual(R, t, p[None], uv[None], s)[0][0]
+
+    def make(i, uv):
+        key_f = 10 + i
+
+        def err(this, v, H):
+            args = [v.atPose3(key_f), v.atPose3(X), v.atVector(S), v.atVector(P)]
+            r0 = residual(*args, uv)
+            if H is not None:
+                for k, a in enumerate(args):
+                    dim = 6 if k < 2 else len(a)
+                    Hk = np.zeros((3, dim))
+                    for c in range(dim):
+                        e = np.zeros(dim)
+                        e[c] = FD_STEP
+                        if k < 2:
+                            ap, am = a.retract(e), a.retract(-e)
+                        else:
+                            ap, am = a + e * max(np.abs(a).max(), 1e-3), a - e * max(
+                                np.abs(a).max(), 1e-3)
+                        lp, lm = list(args), list(args)
+                        lp[k], lm[k] = ap, am
+                        step = 2 * FD_STEP * (1 if k < 2 else max(np.abs(a).max(), 1e-3))
+                        Hk[:, c] = (residual(*lp, uv) - residual(*lm, uv)) / step
+                    H[k] = Hk
+            return r0
+
+        return gtsam.CustomFactor(us_noise, [key_f, X, S, P], err)
+
+    for i, (R, p) in enumerate(zip(st.R, st.p)):
+        T = gtsam.Pose3(gtsam.Rot3(R), p)
+        graph.add(gtsam.PriorFactorPose3(10 + i, T, prior_noise))
+        values.insert(10 + i, T)
+    sample = {round(t, 6): i for i, t in enumerate(st.t)}
+    for t, uv in zip(obs.t, obs.uv):
+        graph.add(make(sample[round(float(t), 6)], uv))
+    result = gtsam.LevenbergMarquardtOptimizer(graph, values).optimize()
+    cov = gtsam.Marginals(graph, result).marginalCovariance(X)
+    return result.atPose3(X), cov
+
+
+def test_block_whitening_equals_per_sample_pose_variables(tmp_path):
+    simulate("bxp", tmp_path, seed=5)
+    ds = load_dataset(tmp_path)
+    sol = calibrate(ds)
+    T_ref, cov_ref = _per_sample_reference(ds, sol.initial)
+    cov = sol.covariance["T_flange_image"]
+    np.testing.assert_allclose(
+        np.sqrt(np.diag(cov)), np.sqrt(np.diag(cov_ref)), rtol=EQUIVALENCE_COV_RTOL
+    )
+    R, t = sol.values["T_flange_image"]
+    d = gtsam.Pose3.Logmap(T_ref.between(gtsam.Pose3(gtsam.Rot3(R), t)))
+    assert np.all(np.abs(d) < EQUIVALENCE_EST_SIGMA * np.sqrt(np.diag(cov_ref)))
+
+
+def test_ignoring_stream_noise_is_detected_by_nees(tmp_path):
+    """Counter-test of the NEES check: the same data with the tracker's sigma set to zero gives
+    a covariance that the errors contradict (mean NEES far above the 99 % band), so the
+    consistency test in test_rigs.py would catch an engine that dropped stream noise."""
+    n_seeds, dim = 8, 6
+    nees = []
+    for seed in range(n_seeds):
+        d = tmp_path / str(seed)
+        simulate("zphantom_tracked", d, seed=seed)
+        truth = yaml.safe_load((d / "truth.yaml").read_text())["transforms"]
+        ds = load_dataset(d)
+        for e in ds.edges:
+            if e.kind == "stream":
+                e.stream.sigma_rotation = e.stream.sigma_translation = 0.0
+        sol = calibrate(ds)
+        M = np.asarray(truth["T_probe_marker_image"]["matrix"], float)
+        M[:3, 3] *= 1e-3
+        R, t = sol.values["T_probe_marker_image"]
+        err = gtsam.Pose3.Logmap(gtsam.Pose3(gtsam.Rot3(R), t).between(gtsam.Pose3(M)))
+        nees.append(err @ np.linalg.solve(sol.covariance["T_probe_marker_image"], err))
+    upper = chi2.ppf(0.995, dim * n_seeds) / n_seeds
+    assert np.mean(nees) > 3 * upper
