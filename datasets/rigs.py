@@ -27,7 +27,7 @@ import numpy as np
 import yaml
 from scipy.spatial.transform import Rotation
 
-from factorcal.lie import compose, inverse, pose_exp, to_matrix
+from factorcal.lie import compose, inverse, se3_exp, to_matrix
 
 MM = 1e-3
 TRACKER_SIGMA = {"translation": 0.09, "rotation_deg": 0.05}  # mm, deg
@@ -70,7 +70,7 @@ class RigWriter:
             ],
             axis=1,
         )
-        Rm, pm = compose(R, p, *pose_exp(delta))
+        Rm, pm = compose(R, p, *se3_exp(delta))
         rows = [
             [f"{ti:.6f}", *(f"{x / MM:.9f}" for x in pi), *(f"{x:.12f}" for x in _quat_wxyz(Ri))]
             for ti, Ri, pi in zip(t, Rm, pm)

@@ -16,7 +16,7 @@ from factorcal.datasets.rigs import RIGS, simulate
 from factorcal.engine import Problem
 from factorcal.factors import us_point
 from factorcal.initialize import initial_values
-from factorcal.lie import compose, inverse, pose_exp
+from factorcal.lie import compose, inverse, se3_exp
 from factorcal.solve import calibrate
 
 #: Central differences with this step (rad / m, or relative for vectors).
@@ -34,7 +34,7 @@ def _perturbed(x, v, c, eps):
     if v.kind == "pose":
         e = np.zeros(6)
         e[c] = eps
-        out[v.name] = compose(*x[v.name], *pose_exp(e))
+        out[v.name] = compose(*x[v.name], *se3_exp(e))
     else:
         e = np.zeros(v.dim)
         e[c] = eps
@@ -52,7 +52,7 @@ def test_problem_jacobian_matches_central_differences(tmp_path, rig):
     # move away from the (near-zero residual) initial point, not only at identity
     for v in problem.variables.values():
         if v.kind == "pose":
-            x[v.name] = compose(*x[v.name], *pose_exp(rng.normal(size=6) * 1e-2))
+            x[v.name] = compose(*x[v.name], *se3_exp(rng.normal(size=6) * 1e-2))
         else:
             x[v.name] = x[v.name] * (1 + rng.normal(size=v.dim) * 1e-3)
     r, J, _, _ = problem.evaluate(x)
@@ -83,7 +83,7 @@ def test_stream_noise_jacobian_matches_perturbed_streams(tmp_path, rig):
             d = rng.normal(size=6) * FD_STEP
             deltas.append(d)
             st = e.stream
-            st.R, st.p = compose(st.R, st.p, *pose_exp(np.broadcast_to(d, (len(st.t), 6))))
+            st.R, st.p = compose(st.R, st.p, *se3_exp(np.broadcast_to(d, (len(st.t), 6))))
     r2 = Problem(ds2).evaluate(x, want_jacobian=False)[0]
     pred = Jd @ np.concatenate(deltas)
     assert np.linalg.norm((r2 - r) - pred) < JACOBIAN_RTOL * np.linalg.norm(r2 - r)

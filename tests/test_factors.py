@@ -15,6 +15,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from factorcal.factors import camera_corner, point_pair, pose_loop, us_point, us_wire
+from factorcal import lie
 
 SEEDS = (0, 1, 2)
 N_ROWS = 16
@@ -469,7 +470,7 @@ def test_pose_loop_at_pi_is_finite_and_a_log():
     r, J_pose, valid = pose_loop.residual(R, t)
     assert valid.all() and np.all(np.isfinite(J_pose))
     np.testing.assert_allclose(np.linalg.norm(r[:, :3], axis=1), np.pi, atol=EXACT_LOG_ATOL)
-    R_back, t_back = pose_loop.se3_exp(r)
+    R_back, t_back = lie.se3_exp(r)
     np.testing.assert_allclose(R_back, R, atol=EXACT_LOG_ATOL)
     np.testing.assert_allclose(t_back, t, atol=EXACT_LOG_ATOL)
 
@@ -503,15 +504,15 @@ def test_pose_loop_identity_and_degenerate():
 def test_exp_log_helpers_match_gtsam(seed):
     rng = np.random.default_rng(seed)
     xi, poses, R, t = poses_with_angles(rng, LOG_TEST_ANGLES_RAD, per_angle=2)
-    R_exp, t_exp = pose_loop.se3_exp(xi)
+    R_exp, t_exp = lie.se3_exp(xi)
     np.testing.assert_allclose(R_exp, R, rtol=0, atol=EXPMAP_ATOL)
     np.testing.assert_allclose(t_exp, t, rtol=0, atol=EXPMAP_ATOL)
-    np.testing.assert_allclose(pose_loop.so3_exp(xi[:, :3]), R, rtol=0, atol=EXPMAP_ATOL)
+    np.testing.assert_allclose(lie.so3_exp(xi[:, :3]), R, rtol=0, atol=EXPMAP_ATOL)
     omega_gtsam = np.array([gtsam.Rot3.Logmap(P.rotation()) for P in poses])
-    np.testing.assert_allclose(pose_loop.so3_log(R), omega_gtsam, rtol=0, atol=EXACT_LOG_ATOL)
-    np.testing.assert_allclose(pose_loop.se3_log(R, t), xi, rtol=0, atol=EXACT_LOG_ATOL)
+    np.testing.assert_allclose(lie.so3_log(R), omega_gtsam, rtol=0, atol=EXACT_LOG_ATOL)
+    np.testing.assert_allclose(lie.se3_log(R, t), xi, rtol=0, atol=EXACT_LOG_ATOL)
     jr_inv_gtsam = np.array([gtsam.Rot3.LogmapDerivative(w) for w in xi[:, :3]])
-    np.testing.assert_allclose(pose_loop.so3_right_jacobian_inv(xi[:, :3]), jr_inv_gtsam,
+    np.testing.assert_allclose(lie.so3_right_jacobian_inv(xi[:, :3]), jr_inv_gtsam,
                                rtol=0, atol=GTSAM_LOGMAP_ATOL)
     # Leading shapes other than (N,) work too.
-    assert pose_loop.so3_log(R.reshape(2, -1, 3, 3)).shape == (2, len(R) // 2, 3)
+    assert lie.so3_log(R.reshape(2, -1, 3, 3)).shape == (2, len(R) // 2, 3)
