@@ -15,6 +15,7 @@ Rigs:
     handeye            seed 004: eye-in-hand camera, 8x6 board of 25 mm, unknown intrinsics.
     dual_robot         seed 003: a camera on each robot, one shared board, T_base1_base2 unknown.
     tracker_robot      seed 002: tracker to robot from tracked marker poses (AX = YB).
+    pointer_touch      seed 003: pointer tips of two robots touching, T_base1_base2 unknown.
 """
 
 from __future__ import annotations
@@ -480,6 +481,41 @@ def rig_tracker_robot(rng, seed, n=30):
     return w
 
 
+def rig_pointer_touch(rng, seed, n=25):
+    """Seed 003's validation protocol used as calibration data: a pointer on each KUKA's
+    flange, the two tips brought together at n places of the shared workspace; the tips'
+    offsets are known (CAD), T_base1_base2 is unknown."""
+    w = RigWriter("pointer_touch", seed, rng)
+    R_b1b2 = Rotation.from_euler("z", 180 + rng.normal() * 5, degrees=True).as_matrix()
+    p_b1b2 = np.array([1.2, 0.0, 0.0]) + rng.normal(size=3) * 0.02
+    tip1 = np.array([0.0, 0.0, 0.10])  # pointer tips on the flanges' z axes
+    tip2 = np.array([0.0, 0.0, 0.12])
+    # contact points spread over the shared workspace, each robot approaching from its side
+    p_b1_contact = np.array([0.6, 0.0, 0.3]) + rng.uniform(-0.2, 0.2, size=(n, 3))
+    R_b1f1 = np.stack([Rotation.from_euler("y", 90, degrees=True).as_matrix() @ _rot(rng, 30)
+                       for _ in range(n)])
+    t_b1f1 = p_b1_contact - np.einsum("nij,j->ni", R_b1f1, tip1)
+    R_b2b1, p_b2b1 = inverse(R_b1b2, p_b1b2)
+    p_b2_contact = np.einsum("ij,nj->ni", R_b2b1, p_b1_contact) + p_b2b1
+    R_b2f2 = np.stack([Rotation.from_euler("y", 90, degrees=True).as_matrix() @ _rot(rng, 30)
+                       for _ in range(n)])
+    t_b2f2 = p_b2_contact - np.einsum("nij,j->ni", R_b2f2, tip2)
+    # the tips touch within a contact tolerance (sigma of the point pair)
+    contact_sigma_mm = 0.1
+    t_b2f2 = t_b2f2 + rng.normal(size=(n, 3)) * contact_sigma_mm * MM
+    t = np.arange(n) * 1.0
+    w.stream("base1", "flange1", "robot1.csv", t, R_b1f1, t_b1f1, ROBOT_SIGMA)
+    w.stream("base2", "flange2", "robot2.csv", t, R_b2f2, t_b2f2, ROBOT_SIGMA)
+    w.unknown("base1", "base2", R_b1b2, p_b1b2)
+    w.sensors["pointer1"] = {"kind": "pointer", "frame": "flange1",
+                             "tip": [float(x / MM) for x in tip1]}
+    w.targets["tip2"] = {"kind": "point", "frame": "flange2",
+                         "position": [float(x / MM) for x in tip2]}
+    w.observation({"sensor": "pointer1", "target": "tip2", "sigma": contact_sigma_mm},
+                  "touches.csv", ["t"], [[f"{ti:.6f}"] for ti in t])
+    return w
+
+
 RIGS = {
     "bxp": rig_bxp,
     "crosswire_tracked": rig_crosswire_tracked,
@@ -488,6 +524,7 @@ RIGS = {
     "handeye": rig_handeye,
     "dual_robot": rig_dual_robot,
     "tracker_robot": rig_tracker_robot,
+    "pointer_touch": rig_pointer_touch,
 }
 
 

@@ -34,6 +34,6 @@ def summary_lines(solution) -> list[str]:
         lines.append(f"points/{name}: [{v}] {unit} (1 sigma [{s}])")
     for label, e in doc["residuals"].items():
         extra = f" {e['rms']:.3f} {e.get('unit', '')}" if "rms" in e else ""
-        lines.append(f"residuals {label} ({e['name']}, {e['count']}):{extra}, "
+        lines.append(f"residuals {label} ({e['source']}, {e['count']} rows):{extra}, "
                      f"whitened rms {e['rms_whitened']:.3f}")
     return lines

@@ -89,7 +89,7 @@ def result_document(solution) -> dict:
         doc["points"] = points
     residuals = {}
     for label, s in solution.residuals.items():
-        e = {"kind": s["kind"], "name": s["name"], "count": int(s["count"])}
+        e = {"kind": s["kind"], "source": s["source"], "count": int(s["count"])}
         if "rms_px" in s:
             e["rms"] = _f(s["rms_px"])
             e["unit"] = "px"

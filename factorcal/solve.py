@@ -93,14 +93,18 @@ def residual_statistics(problem: Problem, values: dict):
     _, std = problem.residual_std(values)
     chi2 = float(rw @ rw)
     stats: dict = {}
+    names = [f"{o.sensor}/{o.target}" for o in problem.ds.observations]
+    names = [n if names.count(n) == 1 else f"{n}#{k}" for k, n in enumerate(names)]
     for grp in problem.groups:
         m = ROW_DIM[grp.kind]
         res = r[grp.offset : grp.offset + grp.size].reshape(grp.n, m)
         z = (r / std)[grp.offset : grp.offset + grp.size].reshape(grp.n, m)
-        label = grp.label if grp.kind == "loop" else f"observations[{grp.obs.index}]"
+        if grp.kind == "loop":
+            label, source = grp.label, "transforms[%d]" % grp.chain[0][0]
+        else:
+            label, source = names[grp.obs.index], grp.obs.file
         s = stats.setdefault(
-            label,
-            {"kind": grp.kind, "name": grp.label, "parts": [], "z": [], "t": []},
+            label, {"kind": grp.kind, "source": source, "parts": [], "z": [], "t": []}
         )
         s["parts"].append(res)
         s["z"].append(z)

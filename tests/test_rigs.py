@@ -13,6 +13,7 @@ import yaml
 from scipy.stats import chi2
 
 from factorcal.datasets.rigs import RIGS, simulate
+from factorcal.montecarlo import nees, nees_band
 from factorcal.result import result_document
 from factorcal.solve import calibrate
 
@@ -81,32 +82,8 @@ def test_mean_nees_inside_chi2_band(runs, rig):
     per_var: dict[str, list] = {}
     for sol, _, truth in runs(rig):
         for v in sol.problem.variables.values():
-            err, dim = _si_error(sol, v, truth)
-            P = sol.covariance[v.name]
-            per_var.setdefault(v.name, []).append(float(err @ np.linalg.solve(P, err)))
-    for name, nees in per_var.items():
-        dim = sol.problem.variables[name].dim
-        k = len(nees)
-        lo = chi2.ppf((1 - NEES_BAND_PROBABILITY) / 2, dim * k) / k
-        hi = chi2.ppf(1 - (1 - NEES_BAND_PROBABILITY) / 2, dim * k) / k
-        mean = float(np.mean(nees))
+            per_var.setdefault(v.name, []).append(nees(sol, v, truth))
+    for name, values in per_var.items():
+        lo, hi = nees_band(sol.problem.variables[name].dim, len(values), NEES_BAND_PROBABILITY)
+        mean = float(np.mean(values))
         assert lo <= mean <= hi, f"{rig} {name}: mean NEES {mean:.2f} outside [{lo:.2f}, {hi:.2f}]"
-
-
-def _si_error(sol, v, truth):
-    """Error of one variable in SI and in the variable's own tangent space."""
-    mm = 1e-3
-    x = sol.values[v.name]
-    if v.kind == "pose":
-        T = truth["transforms"][v.name]
-        M = np.asarray(T["matrix"], float)
-        M[:3, 3] *= mm
-        T_est = gtsam.Pose3(gtsam.Rot3(x[0]), x[1])
-        return gtsam.Pose3.Logmap(T_est.between(gtsam.Pose3(M))), 6
-    if v.kind == "spacing":
-        return np.asarray(truth["pixel_spacing"][v.ref]) * mm - x, 2
-    if v.kind == "point":
-        return np.asarray(truth["points"][v.ref]) * mm - x, 3
-    t = truth["intrinsics"][v.ref]
-    K = np.array([t["fx"], t["fy"], t["cx"], t["cy"], *t["dist"]])
-    return K - x, 9

@@ -1,0 +1,128 @@
+"""Monte Carlo over simulated rigs: errors against truth, NEES of the reported covariance, time.
+
+``python -m factorcal.montecarlo [--seeds N] [--rigs a,b] [--scaling]`` prints Markdown tables.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import gtsam
+import numpy as np
+import yaml
+from scipy.stats import chi2
+
+from factorcal.datasets.rigs import RIGS, simulate
+
+from .solve import calibrate
+
+MM = 1e-3
+NEES_BAND_PROBABILITY = 0.99
+
+
+def variable_error(solution, variable, truth: dict) -> np.ndarray:
+    """Error of one variable in its tangent space, SI: T_true = T_est * Exp(e) for poses
+    (GTSAM order, rad and m), truth - estimate for vectors."""
+    x = solution.values[variable.name]
+    if variable.kind == "pose":
+        M = np.asarray(truth["transforms"][variable.name]["matrix"], float)
+        M[:3, 3] *= MM
+        T_est = gtsam.Pose3(gtsam.Rot3(x[0]), x[1])
+        return gtsam.Pose3.Logmap(T_est.between(gtsam.Pose3(M)))
+    if variable.kind == "spacing":
+        return np.asarray(truth["pixel_spacing"][variable.ref]) * MM - x
+    if variable.kind == "point":
+        return np.asarray(truth["points"][variable.ref]) * MM - x
+    k = truth["intrinsics"][variable.ref]
+    return np.array([k["fx"], k["fy"], k["cx"], k["cy"], *k["dist"]]) - x
+
+
+def nees(solution, variable, truth) -> float:
+    e = variable_error(solution, variable, truth)
+    return float(e @ np.linalg.solve(solution.covariance[variable.name], e))
+
+
+def nees_band(dim: int, runs: int, probability: float = NEES_BAND_PROBABILITY):
+    """Two-sided band of the mean NEES over ``runs`` independent runs."""
+    tail = (1 - probability) / 2
+    return chi2.ppf(tail, dim * runs) / runs, chi2.ppf(1 - tail, dim * runs) / runs
+
+
+def run_rig(rig: str, seeds, workdir: Path, **rig_kwargs):
+    """Simulate and solve a rig for each seed; (solution, truth, seconds) per run."""
+    out = []
+    for seed in seeds:
+        d = Path(workdir) / f"{rig}_{seed}"
+        simulate(rig, d, seed=seed, **rig_kwargs)
+        t0 = time.perf_counter()
+        sol = calibrate(d)
+        out.append((sol, yaml.safe_load((d / "truth.yaml").read_text()),
+                    time.perf_counter() - t0))
+    return out
+
+
+def rig_table(rig: str, runs) -> list[str]:
+    sol0 = runs[0][0]
+    lines = []
+    for v in sol0.problem.variables.values():
+        errs = np.array([variable_error(s, v, t) for s, t, _ in runs])
+        ne = np.array([nees(s, v, t) for s, t, _ in runs])
+        lo, hi = nees_band(v.dim, len(runs))
+        ok = "yes" if lo <= ne.mean() <= hi else "NO"
+        if v.kind == "pose":
+            std = np.array([np.sqrt(np.diag(s.covariance[v.name])) for s, _, _ in runs])
+            terr = np.sqrt(np.mean(np.sum(errs[:, 3:] ** 2, axis=1))) / MM
+            rerr = np.degrees(np.sqrt(np.mean(np.sum(errs[:, :3] ** 2, axis=1))))
+            tstd = np.sqrt(np.mean(np.sum(std[:, 3:] ** 2, axis=1))) / MM
+            rstd = np.degrees(np.sqrt(np.mean(np.sum(std[:, :3] ** 2, axis=1))))
+            err_txt = f"{terr:.3f} mm / {rerr:.3f} deg"
+            std_txt = f"{tstd:.3f} mm / {rstd:.3f} deg"
+        else:
+            unit, scale = {"spacing": ("mm/px", MM), "point": ("mm", MM)}.get(v.kind, ("", 1))
+            rms = np.sqrt(np.mean(errs**2, axis=0)) / scale
+            std = np.sqrt(np.mean([np.diag(s.covariance[v.name]) for s, _, _ in runs], 0))
+            err_txt = ", ".join(f"{x:.3g}" for x in rms) + f" {unit}"
+            std_txt = ", ".join(f"{x:.3g}" for x in std / scale) + f" {unit}"
+        lines.append(f"| {rig} | {v.name} | {err_txt} | {std_txt} | {ne.mean():.2f} "
+                     f"[{lo:.2f}, {hi:.2f}] {ok} |")
+    return lines
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(prog="python -m factorcal.montecarlo")
+    p.add_argument("--seeds", type=int, default=24)
+    p.add_argument("--rigs", default=",".join(RIGS))
+    p.add_argument("--scaling", action="store_true",
+                   help="also time zphantom_tracked at 300 ... 10,000 frames")
+    args = p.parse_args(argv)
+    with tempfile.TemporaryDirectory() as tmp:
+        print(f"Monte Carlo, {args.seeds} seeds per rig: RMS error against truth, RMS of the "
+              "reported 1-sigma, mean NEES [99 % band]\n")
+        print("| rig | unknown | RMS error | reported sigma (RMS) | mean NEES [band] |")
+        print("|---|---|---|---|---|")
+        timing = []
+        for rig in args.rigs.split(","):
+            runs = run_rig(rig, range(args.seeds), Path(tmp))
+            for line in rig_table(rig, runs):
+                print(line, flush=True)
+            sec = [r[2] for r in runs]
+            timing.append((rig, runs[0][0].problem.n_residuals, np.median(sec)))
+        print("\n| rig | residuals | median solve (load + init + LM + marginals) |")
+        print("|---|---|---|")
+        for rig, m, s in timing:
+            print(f"| {rig} | {m} | {s * 1e3:.0f} ms |")
+        if args.scaling:
+            print("\n| zphantom_tracked frames | residuals | solve (median of 3) | iterations |")
+            print("|---|---|---|---|")
+            for n in (300, 1000, 3000, 10000):
+                runs = run_rig("zphantom_tracked", range(3), Path(tmp), n=n)
+                print(f"| {n} | {runs[0][0].problem.n_residuals} | "
+                      f"{np.median([r[2] for r in runs]):.2f} s | {runs[0][0].iterations} |",
+                      flush=True)
+
+
+if __name__ == "__main__":
+    main()
