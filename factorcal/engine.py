@@ -58,8 +58,10 @@ class Group:
 
     kind: str
     chain: Chain
-    t: np.ndarray  # (n,)
-    samples: dict  # stream edge index -> (n,) sample indices
+    t: np.ndarray  # (n,) time of each row
+    ut: np.ndarray  # (nu,) distinct times: chains are evaluated once per time
+    uidx: np.ndarray  # (n,) row -> index into ut
+    samples: dict  # stream edge index -> (nu,) sample indices at ut
     obs: object = None  # the dataset Observation, None for a loop
     rows: np.ndarray = None  # (n,) row indices into the observation's arrays
     label: str = ""
@@ -69,6 +71,12 @@ class Group:
     @property
     def n(self) -> int:
         return len(self.t)
+
+    @classmethod
+    def build(cls, kind, chain, t, graph: FrameGraph, **kw) -> "Group":
+        ut, uidx = np.unique(t, return_inverse=True)
+        samples = {i: graph.sample_index(i, ut) for i, _ in chain if graph.edge(i).kind == "stream"}
+        return cls(kind, chain, t, ut, np.asarray(uidx).reshape(-1), samples, **kw)
 
     @property
     def size(self) -> int:
@@ -125,11 +133,9 @@ class Problem:
                 chain = g.chain(streams, sensor.frame, target.frame)
                 if chain is None:
                     self._no_chain(obs, sensor, target, rows[0], streams)
-                t = obs.t[rows]
-                samples = {i: g.sample_index(i, t) for i, _ in chain if g.edge(i).kind == "stream"}
-                self.groups.append(
-                    Group(obs.kind, chain, t, samples, obs, rows, label=self._obs_label(obs))
-                )
+                self.groups.append(Group.build(
+                    obs.kind, chain, obs.t[rows], g, obs=obs, rows=rows,
+                    label=self._obs_label(obs)))
 
     def _obs_label(self, obs) -> str:
         return f"{obs.sensor}/{obs.target}"
@@ -173,8 +179,8 @@ class Problem:
                 by_cycle.setdefault(cycle, []).append(np.flatnonzero(inverse_idx == k))
         for cycle, parts in by_cycle.items():
             t = times[np.sort(np.concatenate(parts))]
-            samples = {i: g.sample_index(i, t) for i, _ in cycle if g.edge(i).kind == "stream"}
-            sigma = [g.edge(i).stream for i in samples]
+            grp = Group.build("loop", cycle, t, g, label="loop/" + g.name(cycle[0][0]))
+            sigma = [g.edge(i).stream for i in grp.samples]
             if all(s.sigma_rotation == 0 and s.sigma_translation == 0 for s in sigma):
                 raise InputError(
                     "dataset.yaml",
@@ -183,8 +189,7 @@ class Problem:
                     f"({', '.join(g.name(i) for i, _ in cycle)})",
                     "zero noise",
                 )
-            label = "loop/" + g.name(cycle[0][0])
-            self.groups.append(Group("loop", cycle, t, samples, label=label))
+            self.groups.append(grp)
 
     # --- layout and noise ------------------------------------------------------------------------
     def _layout(self):
@@ -251,11 +256,11 @@ class Problem:
             grp.data["tip"] = np.broadcast_to(self.ds.sensors[obs.sensor].tip, (grp.n, 3))
 
     # --- evaluation --------------------------------------------------------------------------
-    def edge_poses(self, grp: Group, values: dict, step):
-        """(R, t) arrays (n,3,3)/(n,3) of one chain step, oriented as walked."""
+    def edge_poses(self, grp: Group, values: dict, step, per_row: bool = True):
+        """(R, t) arrays of one chain step, oriented as walked: per row (n) or per time (nu)."""
         i, fwd = step
         e = self.graph.edge(i)
-        n = grp.n
+        n = len(grp.ut)
         if e.kind == "stream":
             idx = grp.samples[i]
             R, t = e.stream.R[idx], e.stream.p[idx]
@@ -266,13 +271,15 @@ class Problem:
             R, t = np.broadcast_to(R, (n, 3, 3)), np.broadcast_to(t, (n, 3))
         if not fwd:
             R, t = inverse(R, t)
+        if per_row:
+            R, t = R[grp.uidx], t[grp.uidx]
         return R, t
 
     def chain_pose(self, grp: Group, values: dict):
-        """T along the group's chain, and for each step the map from that edge's own right
-        perturbation to the chain's right perturbation (n, 6, 6)."""
-        steps = [self.edge_poses(grp, values, s) for s in grp.chain]
-        n = grp.n
+        """T along the group's chain at each distinct time (nu), and for each step the map from
+        that edge's own right perturbation to the chain's right perturbation (nu, 6, 6)."""
+        steps = [self.edge_poses(grp, values, s, per_row=False) for s in grp.chain]
+        n = len(grp.ut)
         R = np.broadcast_to(np.eye(3), (n, 3, 3))
         t = np.zeros((n, 3))
         maps = [None] * len(steps)
@@ -297,6 +304,7 @@ class Problem:
         valid = np.ones(M, bool)
         for grp in self.groups:
             R, t, maps = self.chain_pose(grp, values)
+            R, t = R[grp.uidx], t[grp.uidx]
             sl = slice(grp.offset, grp.offset + grp.size)
             m = ROW_DIM[grp.kind]
             extra = {}  # variable name -> (n, m, dim) Jacobian
@@ -348,7 +356,7 @@ class Problem:
             if not want_jacobian:
                 continue
             for (i, _), Mk in zip(grp.chain, maps):
-                Jk = (Jp @ Mk).reshape(-1, POSE_DOF)
+                Jk = (Jp @ Mk[grp.uidx]).reshape(-1, POSE_DOF)
                 e = self.graph.edge(i)
                 if e.kind == "unknown":
                     J[sl, self.var_cols[self.pose_var_of_edge[i].name]] += Jk

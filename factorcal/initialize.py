@@ -155,8 +155,7 @@ def _camera_views(problem: Problem, init: dict) -> list:
             if not sel:
                 continue
             t = np.array([per_view[k][1] for k in sel])
-            samples = {i: problem.graph.sample_index(i, t) for i in grp.samples}
-            view = Group("loop", grp.chain, t, samples, label=grp.label)
+            view = Group.build("loop", grp.chain, t, problem.graph, label=grp.label)
             Rm = np.stack([poses[k][0] for k in sel])
             tm = np.stack([poses[k][1] for k in sel])
             views.append((view, Rm, tm))
