@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 import yaml
+from scipy.spatial.transform import Rotation
 
 from factorcal.errors import InputError
 
@@ -204,20 +205,10 @@ class Dataset:
 
 
 def quat_wxyz_to_matrix(q: np.ndarray) -> np.ndarray:
-    """Unit quaternions (..., 4) in (w, x, y, z) order -> rotation matrices (..., 3, 3)."""
+    """Unit quaternions (N, 4) or (4,) in (w, x, y, z) order -> rotation matrices (SciPy's
+    conversion; SciPy takes scalar-last, hence the roll)."""
     q = np.asarray(q, dtype=float)
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    R = np.empty(q.shape[:-1] + (3, 3))
-    R[..., 0, 0] = 1 - 2 * (y * y + z * z)
-    R[..., 0, 1] = 2 * (x * y - w * z)
-    R[..., 0, 2] = 2 * (x * z + w * y)
-    R[..., 1, 0] = 2 * (x * y + w * z)
-    R[..., 1, 1] = 1 - 2 * (x * x + z * z)
-    R[..., 1, 2] = 2 * (y * z - w * x)
-    R[..., 2, 0] = 2 * (x * z - w * y)
-    R[..., 2, 1] = 2 * (y * z + w * x)
-    R[..., 2, 2] = 1 - 2 * (x * x + y * y)
-    return R
+    return Rotation.from_quat(np.roll(q, -1, axis=-1)).as_matrix()
 
 
 class _Shown:
