@@ -135,10 +135,7 @@ class Problem:
                     self._no_chain(obs, sensor, target, rows[0], streams)
                 self.groups.append(Group.build(
                     obs.kind, chain, obs.t[rows], g, obs=obs, rows=rows,
-                    label=self._obs_label(obs)))
-
-    def _obs_label(self, obs) -> str:
-        return f"{obs.sensor}/{obs.target}"
+                    label=f"{obs.sensor}/{obs.target}"))
 
     def _no_chain(self, obs, sensor, target, row, streams):
         g = self.graph
@@ -193,7 +190,6 @@ class Problem:
 
     # --- layout and noise ------------------------------------------------------------------------
     def _layout(self):
-        ds = self.ds
         offset = 0
         sigma_meas, block_time = [], []
         for grp in self.groups:
@@ -238,7 +234,6 @@ class Problem:
             self.var_cols[v.name] = slice(col, col + v.dim)
             col += v.dim
         self.n_params = col
-        del ds
 
     def _group_data(self, grp: Group):
         if grp.kind == "loop":
@@ -307,50 +302,7 @@ class Problem:
             R, t = R[grp.uidx], t[grp.uidx]
             sl = slice(grp.offset, grp.offset + grp.size)
             m = ROW_DIM[grp.kind]
-            extra = {}  # variable name -> (n, m, dim) Jacobian
-            if grp.kind == "loop":
-                res, Jp, ok = pose_loop.residual(R, t)
-            elif grp.kind == "us_point":
-                sensor = self.ds.sensors[grp.obs.sensor]
-                s_name = f"pixel_spacing/{grp.obs.sensor}"
-                spacing = values[s_name] if sensor.pixel_spacing is None else sensor.pixel_spacing
-                p_name = f"points/{grp.obs.target}"
-                target = self.ds.targets[grp.obs.target]
-                p = values[p_name] if target.position is None else target.position
-                res, Jp, Jpt, Js, ok = us_point.residual(
-                    R, t, np.broadcast_to(p, (grp.n, 3)), grp.data["uv"], spacing
-                )
-                if sensor.pixel_spacing is None:
-                    extra[s_name] = Js
-                if target.position is None:
-                    extra[p_name] = Jpt
-            elif grp.kind == "us_wire":
-                sensor = self.ds.sensors[grp.obs.sensor]
-                s_name = f"pixel_spacing/{grp.obs.sensor}"
-                spacing = values[s_name] if sensor.pixel_spacing is None else sensor.pixel_spacing
-                res, Jp, Js, ok = us_wire.residual(
-                    R, t, grp.data["a"], grp.data["b"], grp.data["uv"], spacing
-                )
-                if sensor.pixel_spacing is None:
-                    extra[s_name] = Js
-            elif grp.kind == "corner":
-                sensor = self.ds.sensors[grp.obs.sensor]
-                k_name = f"intrinsics/{grp.obs.sensor}"
-                K = values[k_name] if sensor.intrinsics is None else sensor.intrinsics
-                res, Jp, JK, ok = camera_corner.residual(
-                    R, t, grp.data["p_board"], grp.data["uv"], K
-                )
-                if sensor.intrinsics is None:
-                    extra[k_name] = JK
-            else:  # point_pair: pointer tip (sensor frame) and target point coincide
-                target = self.ds.targets[grp.obs.target]
-                p_name = f"points/{grp.obs.target}"
-                p = values[p_name] if target.position is None else target.position
-                res, Jp, Jpb, _, ok = point_pair.residual(
-                    R, t, np.broadcast_to(p, (grp.n, 3)), grp.data["tip"]
-                )
-                if target.position is None:
-                    extra[p_name] = Jpb
+            res, Jp, ok, extra = self._residual(grp, R, t, values)
             r[sl] = res.reshape(-1)
             valid[sl] = np.repeat(ok, m)
             if not want_jacobian:
@@ -366,6 +318,44 @@ class Problem:
             for name, Jx in extra.items():
                 J[sl, self.var_cols[name]] += Jx.reshape(-1, self.variables[name].dim)
         return r, J, Jd, valid
+
+    def _residual(self, grp: Group, R, t, values):
+        """The group's factor on its chain poses: residual, Jacobian w.r.t. the chain pose, the
+        validity mask, and Jacobians w.r.t. the sensor / target variables by name."""
+        extra = {}  # variable name -> (n, m, dim) Jacobian
+
+        def param(name, known):
+            # a sensor / target quantity: its variable's value when unknown, else the value given
+            return values[name] if known is None else known
+
+        if grp.kind == "loop":
+            res, Jp, ok = pose_loop.residual(R, t)
+            return res, Jp, ok, extra
+        sensor = self.ds.sensors[grp.obs.sensor]
+        target = self.ds.targets[grp.obs.target]
+        s_name = f"pixel_spacing/{grp.obs.sensor}"
+        p_name = f"points/{grp.obs.target}"
+        k_name = f"intrinsics/{grp.obs.sensor}"
+        if grp.kind in ("us_point", "point_pair"):
+            p = np.broadcast_to(param(p_name, target.position), (grp.n, 3))
+        if grp.kind == "us_point":
+            res, Jp, Jpt, Js, ok = us_point.residual(
+                R, t, p, grp.data["uv"], param(s_name, sensor.pixel_spacing))
+            extra[s_name], extra[p_name] = Js, Jpt
+        elif grp.kind == "us_wire":
+            res, Jp, Js, ok = us_wire.residual(
+                R, t, grp.data["a"], grp.data["b"], grp.data["uv"],
+                param(s_name, sensor.pixel_spacing))
+            extra[s_name] = Js
+        elif grp.kind == "corner":
+            res, Jp, JK, ok = camera_corner.residual(
+                R, t, grp.data["p_board"], grp.data["uv"], param(k_name, sensor.intrinsics))
+            extra[k_name] = JK
+        else:  # point_pair: pointer tip (sensor frame) and target point coincide
+            res, Jp, Jpb, _, ok = point_pair.residual(R, t, p, grp.data["tip"])
+            extra[p_name] = Jpb
+        # keep only the Jacobians of quantities that are variables
+        return res, Jp, ok, {n: J for n, J in extra.items() if n in self.variables}
 
     def whiten(self, r, J, Jd):
         """Whiten per noise block: L_b^-1 r_b, L_b^-1 J_b with L_b L_b^T = Sigma_b."""
