@@ -203,7 +203,7 @@ class Problem:
             elif grp.kind == "us_wire":
                 s = us_wire.sigmas(grp.obs.sigma_px)
             elif grp.kind == "corner":
-                s = np.full(2, grp.obs.sigma_px)
+                s = camera_corner.sigmas(grp.obs.sigma_px)
             else:
                 s = np.full(3, grp.obs.sigma)
             sigma_meas.append(np.tile(s, grp.n))

@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from factorcal.factors._noise import pixel_sigmas
 from factorcal.lie import skew
 
 RESIDUAL_DIM = 2
@@ -58,11 +59,8 @@ MIN_SPACING_M_PER_PX = 1e-12
 DEGENERATE_RESIDUAL = np.array([1.0e3, 1.0e3])
 
 
-def sigmas(sigma_px: float) -> np.ndarray:
-    """Noise sigmas (2,) matching ``residual``: [sigma_px, sigma_px] in pixels."""
-    if not sigma_px > 0:
-        raise ValueError(f"sigma_px must be positive, got {sigma_px}")
-    return np.array([sigma_px, sigma_px], dtype=float)
+#: Noise sigmas (2,) matching ``residual``: [sigma_px, sigma_px] in pixels.
+sigmas = pixel_sigmas
 
 
 def residual(R: np.ndarray, t: np.ndarray, a: np.ndarray, b: np.ndarray, uv: np.ndarray,
