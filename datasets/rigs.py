@@ -61,7 +61,8 @@ class RigWriter:
         self.name, self.seed, self.rng = name, seed, rng
         self.transforms, self.sensors, self.targets, self.observations = [], {}, {}, []
         self.files: dict[str, tuple[list, list]] = {}
-        self.truth = {"transforms": {}, "pixel_spacing": {}, "intrinsics": {}, "points": {}}
+        self.truth = {"transforms": {}, "pixel_spacing": {}, "intrinsics": {}, "points": {},
+                      "outliers": {}}
 
     def stream(self, parent, child, file, t, R, p, sigma):
         delta = np.concatenate(
@@ -94,6 +95,41 @@ class RigWriter:
     def observation(self, entry: dict, file: str, header: list, rows: list):
         self.files[file] = (header, rows)
         self.observations.append({**entry, "file": file})
+
+    def corrupt(self, fraction: float, rng) -> None:
+        """Turn ``fraction`` of the measurements into gross outliers (mis-detections): pixels
+        moved 15-150 px (at least 30 sigma) in a random direction; where an observation has no
+        pixels (point pairs) or there is none (AX = YB), samples of the last stream are moved by
+        5-20 mm and 2-5 deg. The rows are recorded in truth.yaml under ``outliers``."""
+        bad: dict[str, list] = {}
+        targets = [o["file"] for o in self.observations
+                   if "u" in self.files[o["file"]][0]]
+        if not targets:
+            targets = [self.transforms[[i for i, tr in enumerate(self.transforms)
+                                        if "stream" in tr][-1]]["stream"]]
+        for file in targets:
+            header, rows = self.files[file]
+            pick = np.sort(rng.choice(len(rows), int(round(fraction * len(rows))), replace=False))
+            col = {name: k for k, name in enumerate(header)}
+            for k in pick:
+                row = rows[k]
+                if "u" in col:
+                    ang, dist = rng.uniform(0, 2 * np.pi), rng.uniform(15, 150)
+                    row[col["u"]] = f"{float(row[col['u']]) + dist * np.cos(ang):.4f}"
+                    row[col["v"]] = f"{float(row[col['v']]) + dist * np.sin(ang):.4f}"
+                else:
+                    d = rng.normal(size=3)
+                    p = np.array([float(row[col[c]]) for c in "xyz"])
+                    p += d / np.linalg.norm(d) * rng.uniform(5, 20)
+                    q = np.array([float(row[col[c]]) for c in ("qx", "qy", "qz", "qw")])
+                    R = Rotation.from_quat(q) * Rotation.from_matrix(_rot(rng, 5.0))
+                    qw = _quat_wxyz(R.as_matrix())
+                    for c, x in zip("xyz", p):
+                        row[col[c]] = f"{x:.9f}"
+                    for c, x in zip(("qw", "qx", "qy", "qz"), qw):
+                        row[col[c]] = f"{x:.12f}"
+            bad[file] = [int(k) + 2 for k in pick]  # file lines (header = line 1)
+        self.truth["outliers"] = bad
 
     def write(self, out_dir) -> Path:
         out = Path(out_dir)
@@ -528,9 +564,16 @@ RIGS = {
 }
 
 
-def simulate(rig: str, out_dir, seed: int = 0, **kwargs) -> Path:
-    """Write the dataset of a named rig (and its truth.yaml) to ``out_dir``."""
+def simulate(rig: str, out_dir, seed: int = 0, outliers: float = 0.0, **kwargs) -> Path:
+    """Write the dataset of a named rig (and its truth.yaml) to ``out_dir``.
+
+    ``outliers``: fraction of measurements made gross outliers, drawn from their own random
+    stream so that the rest of the data is the same as without them.
+    """
     if rig not in RIGS:
         raise KeyError(rig)
     rng = np.random.default_rng(seed)
-    return RIGS[rig](rng, seed, **kwargs).write(out_dir)
+    writer = RIGS[rig](rng, seed, **kwargs)
+    if outliers > 0:
+        writer.corrupt(outliers, np.random.default_rng([seed, 1]))
+    return writer.write(out_dir)

@@ -25,6 +25,10 @@ def _parser() -> argparse.ArgumentParser:
     c.add_argument("dataset", type=Path, help="dataset directory (with dataset.yaml)")
     c.add_argument("--out", type=Path, required=True, help="output directory for result.yaml")
     c.add_argument("--quiet", action="store_true", help="print only the result path")
+    c.add_argument("--robust", default="trim", choices=("trim", "huber", "cauchy", "none"),
+                   help="robust kernel: trim (default; Huber, then rows beyond the 99.9 %% "
+                   "bound of the stated noise rejected), huber, cauchy (from the Huber "
+                   "solution) or none")
 
     s = sub.add_parser("simulate", help="write a synthetic dataset of a named rig + truth.yaml")
     s.add_argument("rig", help="bxp, crosswire_tracked, zphantom_tracked, handeye, "
@@ -44,7 +48,7 @@ def main(argv=None) -> int:
 
     try:
         if args.command == "calibrate":
-            return _calibrate(args.dataset, args.out, args.quiet)
+            return _calibrate(args.dataset, args.out, args.quiet, args.robust)
         if args.command == "simulate":
             return _simulate(args.rig, args.out_dir, args.seed)
         if args.command == "demo":
@@ -57,16 +61,18 @@ def main(argv=None) -> int:
     return 1
 
 
-def _calibrate(dataset: Path, out: Path, quiet: bool) -> int:
+def _calibrate(dataset: Path, out: Path, quiet: bool, robust: str = "trim") -> int:
     from .report import summary_lines
     from .result import write_result
     from .solve import calibrate
 
-    solution = calibrate(dataset)
+    solution = calibrate(dataset, robust=robust)
     path = write_result(solution, out)
     if not quiet:
         for line in summary_lines(solution):
             print(line)
+    for line in solution.warnings:
+        print(f"warning: {line}", file=sys.stderr)
     print(f"result: {path}")
     return 0
 

@@ -27,6 +27,8 @@ from factorcal.errors import InputError
 __all__ = [
     "FORMAT",
     "QUAT_NORM_TOL",
+    "MM_DATASET_MIN_EXTENT",
+    "M_DATASET_MAX_EXTENT",
     "ROT_ORTHO_TOL",
     "UNIT_SCALE",
     "Stream",
@@ -46,6 +48,13 @@ UNIT_SCALE = {"mm": 1e-3, "m": 1.0}
 QUAT_NORM_TOL = 1e-3
 #: max |R^T R - I| allowed for a rotation matrix given in a file (DESIGN.md section 2)
 ROT_ORTHO_TOL = 1e-6
+#: Length-unit plausibility (robotic cells span about 1 cm to 5 m). A ``mm`` dataset whose largest
+#: translation (streams, known transforms, known point positions; in file units) is below this
+#: would put the whole cell inside 5 mm: its numbers are almost surely metres.
+MM_DATASET_MIN_EXTENT = 5.0
+#: An ``m`` dataset with a stream or known translation above this would be a cell over 50 m
+#: across: its numbers are almost surely millimetres.
+M_DATASET_MAX_EXTENT = 50.0
 DEFAULT_SIGMA_ELEVATION_M = 1e-3  # 1 mm beam thickness, whatever the dataset's unit
 DEFAULT_POINT_PAIR_SIGMA_M = 1e-4  # 0.1 mm
 
@@ -825,6 +834,36 @@ def _check_unique(tab: _Table, t: np.ndarray, idx: np.ndarray | None, idx_name: 
                                 f", {idx_name} = {int(idx[order[dup[0]]])}")))
 
 
+def _check_length_unit(unit: str, scale: float, edges: list[Edge],
+                       targets: dict[str, Target]) -> None:
+    """Refuse a ``length_unit`` that the numbers contradict (metres written in a ``mm`` dataset,
+    or millimetres in an ``m`` one), judged by the largest translation magnitude, in file units,
+    over the pose streams, the known transforms and the known point positions. Pixel
+    coordinates, sigmas and target geometry are not looked at. Translations that are all zero
+    (or absent) say nothing about the unit and pass. One vectorised norm per stream."""
+    largest, where = 0.0, DATASET_FILE
+    for e in edges:
+        p = e.stream.p if e.kind == "stream" else e.p if e.kind == "known" else None
+        if p is None or p.size == 0:
+            continue
+        n = float(np.max(np.linalg.norm(p.reshape(-1, 3), axis=1))) / scale
+        if n > largest:
+            largest, where = n, e.stream.file if e.kind == "stream" else DATASET_FILE
+    for g in targets.values():
+        if g.position is not None:
+            n = float(np.linalg.norm(g.position)) / scale
+            if n > largest:
+                largest, where = n, DATASET_FILE
+    if unit == "mm" and 0.0 < largest < MM_DATASET_MIN_EXTENT:
+        raise InputError(where, "length_unit",
+                         f"mm lengths (the largest translation in the data is {largest:.3g}, which "
+                         f"would make the cell {largest:.2g} mm across: are these metres?)")
+    if unit == "m" and largest > M_DATASET_MAX_EXTENT:
+        raise InputError(where, "length_unit",
+                         f"m lengths (the largest translation in the data is {largest:.6g}, which "
+                         f"would make the cell {largest:.0f} m across: are these millimetres?)")
+
+
 # --------------------------------------------------------------------------------------------
 # entry point
 # --------------------------------------------------------------------------------------------
@@ -880,5 +919,6 @@ def load_dataset(path: str | Path) -> Dataset:
                 raise ctx.err(f"{kind}.{n}.frame", "a frame that some entry of transforms joins",
                               item.frame)
     observations = _observations(ctx, path, doc["observations"], sensors, targets)
+    _check_length_unit(unit, ctx.scale, edges, targets)
     return Dataset(path=path, length_unit=unit, scale=ctx.scale, edges=edges, sensors=sensors,
                    targets=targets, observations=observations, name=name, description=description)

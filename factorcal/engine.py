@@ -39,6 +39,8 @@ from .lie import adjoint, compose, inverse
 POSE_DOF = 6
 #: Residual dimension per row of each kind.
 ROW_DIM = {"us_point": 3, "us_wire": 2, "corner": 2, "point_pair": 3, "loop": 6}
+#: A row of weight 0 (rejected) is whitened as if its variance were 1/MIN_WEIGHT times larger.
+MIN_WEIGHT = 1e-12
 #: Relative jitter added to a block covariance's diagonal if Cholesky fails (exactly singular).
 CHOLESKY_JITTER = 1e-12
 
@@ -97,6 +99,17 @@ class Problem:
         if not self.groups:
             raise InputError("dataset.yaml", "observations", "at least one observation row")
         self._layout()
+        if self.n_residuals < self.n_params:
+            raise InputError(
+                "dataset.yaml",
+                "observations",
+                f"at least {self.n_params} residuals for the {self.n_params} unknowns "
+                f"({', '.join(self.variables)})",
+                f"{self.n_residuals}",
+            )
+        #: Robust re-weighting: a row with weight w is treated as if its variance were 1/w
+        #: times larger (IRLS by variance inflation, works inside correlated noise blocks).
+        self.weights = np.ones(self.n_residuals)
 
     # --- variables ---------------------------------------------------------------------------
     def _add(self, name, kind, dim, ref):
@@ -124,11 +137,15 @@ class Problem:
         for obs in self.ds.observations:
             sensor = self.ds.sensors[obs.sensor]
             target = self.ds.targets[obs.target]
-            active = g.active_streams(obs.t)
+            # Canonical row order (time, then corner / wire index): the result does not depend
+            # on the order of the CSV rows.
+            sub = obs.wire if obs.wire is not None else obs.corner
+            order = np.lexsort((np.zeros(len(obs.t)) if sub is None else sub, obs.t))
+            active = g.active_streams(obs.t[order])
             patterns, inverse_idx = np.unique(active, axis=0, return_inverse=True)
             inverse_idx = np.asarray(inverse_idx).reshape(-1)
             for k, pattern in enumerate(patterns):
-                rows = np.flatnonzero(inverse_idx == k)
+                rows = order[np.flatnonzero(inverse_idx == k)]
                 streams = tuple(s for s, on in zip(g.streams, pattern) if on)
                 chain = g.chain(streams, sensor.frame, target.frame)
                 if chain is None:
@@ -366,12 +383,38 @@ class Problem:
             Jdb = Jd[idx]  # (nb, d, S6)
             S = np.einsum("bik,k,bjk->bij", Jdb, self.sigma_delta_sq, Jdb)
             S[:, np.arange(d), np.arange(d)] += var[idx]
+            diag = S[:, np.arange(d), np.arange(d)]
+            S[:, np.arange(d), np.arange(d)] = diag / np.maximum(self.weights[idx], MIN_WEIGHT)
             L = _cholesky(S)
             rhs = np.concatenate([r[idx][..., None], J[idx]], axis=2)
             sol = np.linalg.solve(L, rhs)
             rw[idx] = sol[..., 0]
             Jw[idx] = sol[..., 1:]
         return rw, Jw
+
+    def group_chi2(self, r, Jd, grp: Group, keep_rows: np.ndarray) -> float:
+        """chi^2 of one group's kept rows under their own marginal noise: at each time, the
+        group's rows are correlated through the stream samples they share, so each time's rows
+        are whitened together (the marginal of the block, without the other groups' rows)."""
+        m = ROW_DIM[grp.kind]
+        dims = grp.offset + np.arange(grp.size).reshape(grp.n, m)
+        var = self.sigma_meas**2
+        total = 0.0
+        by_time: dict[int, list] = {}
+        for row in np.flatnonzero(keep_rows):
+            by_time.setdefault(int(grp.uidx[row]), []).append(dims[row])
+        by_size: dict[int, list] = {}
+        for rows in by_time.values():
+            idx = np.concatenate(rows)
+            by_size.setdefault(len(idx), []).append(idx)
+        for d, lists in by_size.items():
+            idx = np.stack(lists)
+            Jdb = Jd[idx]
+            S = np.einsum("bik,k,bjk->bij", Jdb, self.sigma_delta_sq, Jdb)
+            S[:, np.arange(d), np.arange(d)] += var[idx]
+            x = np.linalg.solve(_cholesky(S), r[idx][..., None])[..., 0]
+            total += float(np.sum(x**2))
+        return total
 
     def residual_std(self, values):
         """Marginal std of each raw residual (measurement and stream noise), for reporting."""

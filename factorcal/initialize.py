@@ -30,6 +30,11 @@ from .lie import compose, inverse
 CONSTANT_SEGMENT_RAD = 1e-6
 #: Minimum views (camera) / rows (linear) before a closed form is tried.
 MIN_VIEWS = 3
+#: Robust linear closed forms: random subsets tried (least median of squares), the inlier cut
+#: in robust sigmas (1.4826 x median) and the least-squares rounds on the inliers.
+LMEDS_TRIALS = 200
+INLIER_CUT = 3.0
+INLIER_ROUNDS = 3
 
 
 def initial_values(problem: Problem) -> dict:
@@ -297,12 +302,10 @@ def _linear_bxp(problem, init, pending, sensor, x_name, parts):
             P = np.eye(3) - d[:, :, None] * d[:, None, :]  # removes the along-wire component
             A = P @ A
             b = np.einsum("nij,nj->ni", P, a - tB)
-        A_rows.append(A.reshape(-1, nz))
-        b_rows.append(b.reshape(-1))
-    A = np.concatenate(A_rows)
-    b = np.concatenate(b_rows)
-    z, _, rank, _ = np.linalg.lstsq(A, b, rcond=None)
-    if rank < nz:
+        A_rows.append(A)
+        b_rows.append(b)
+    z = robust_lstsq(np.concatenate(A_rows), np.concatenate(b_rows))
+    if z is None:
         return set()
     c1, c2, tX = z[0:3], z[3:6], z[6:9]
     s_u, s_v = np.linalg.norm(c1), np.linalg.norm(c2)
@@ -324,6 +327,44 @@ def _linear_bxp(problem, init, pending, sensor, x_name, parts):
         init[name] = z[c : c + 3]
         solved.add(name)
     return solved
+
+
+def robust_lstsq(A: np.ndarray, b: np.ndarray):
+    """Solve the stacked linear system A (N, r, nz) z = b (N, r) of N measurements so that
+    gross mis-detections do not spoil it: least median of squares over random subsets of
+    measurements (each subset about twice the minimal size), then least squares on the inliers
+    of the best subset, refined a few rounds. None if the full system is rank deficient."""
+    N, r, nz = A.shape
+    flat_A, flat_b = A.reshape(-1, nz), b.reshape(-1)
+    z, _, rank, _ = np.linalg.lstsq(flat_A, flat_b, rcond=None)
+    if rank < nz:
+        return None
+
+    def sizes(z):
+        return np.linalg.norm(np.einsum("nij,j->ni", A, z) - b, axis=1)
+
+    best, best_median = z, np.median(sizes(z))
+    subset = min(N, int(np.ceil(2 * nz / min(r, 2))))
+    rng = np.random.default_rng(0)  # deterministic: same input, same output
+    if subset < N:
+        for _ in range(LMEDS_TRIALS):
+            idx = rng.choice(N, subset, replace=False)
+            zs, _, rk, _ = np.linalg.lstsq(A[idx].reshape(-1, nz), b[idx].reshape(-1),
+                                           rcond=None)
+            if rk < nz:
+                continue
+            med = np.median(sizes(zs))
+            if med < best_median:
+                best, best_median = zs, med
+    z = best
+    for _ in range(INLIER_ROUNDS):
+        e = sizes(z)
+        inl = e <= INLIER_CUT * 1.4826 * np.median(e) + 1e-12
+        zi, _, rk, _ = np.linalg.lstsq(A[inl].reshape(-1, nz), b[inl].reshape(-1), rcond=None)
+        if rk < nz:
+            break
+        z = zi
+    return z
 
 
 # --- point pairs ---------------------------------------------------------------------------------

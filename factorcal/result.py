@@ -87,7 +87,7 @@ def result_document(solution) -> dict:
         doc["intrinsics"] = intrinsics
     if points:
         doc["points"] = points
-    residuals = {}
+    residuals, outliers = {}, []
     for label, s in solution.residuals.items():
         e = {"kind": s["kind"], "source": s["source"], "count": int(s["count"])}
         if "rms_px" in s:
@@ -103,13 +103,24 @@ def result_document(solution) -> dict:
             e["unit"] = unit
             e["rms_rotation_deg"] = _f(np.degrees(s["rms_rotation_rad"]))
         e["rms_whitened"] = _f(s["rms_whitened"])
-        e["downweighted"] = 0
+        e["downweighted"] = int(s["downweighted"])
+        e["outliers"] = int(np.sum(s["outlier"]))
         residuals[label] = e
+        for k in np.flatnonzero(s["outlier"]):
+            item = {"observation": label, "file": s["source"], "t": _f(s["t"][k]),
+                    "z": _f(s["z"][k]), "weight": _f(s["w"][k])}
+            if s["kind"] != "loop":
+                item["line"] = int(s["line"][k])
+            outliers.append(item)
     doc["residuals"] = residuals
+    doc["outliers"] = outliers
     doc["fit"] = {
         "chi2": _f(solution.chi2),
         "dof": int(solution.dof),
         "iterations": int(solution.iterations),
+        "robust_kernel": solution.robust,
+        "note": "chi2 of the whitened residuals under the final robust weights; covariances "
+                "use the same weights (IRLS at the solution)",
     }
     doc["warnings"] = list(solution.warnings)
     return doc

@@ -10,7 +10,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from factorcal.dataset import QUAT_NORM_TOL, load_dataset, quat_wxyz_to_matrix
+from factorcal.dataset import (M_DATASET_MAX_EXTENT, MM_DATASET_MIN_EXTENT, QUAT_NORM_TOL,
+                               load_dataset, quat_wxyz_to_matrix)
 from factorcal.errors import InputError
 
 S = math.sqrt(0.5)
@@ -483,6 +484,83 @@ def test_missing_directory_and_yaml(tmp_path):
     with pytest.raises(InputError) as info:
         load_dataset(tmp_path)
     assert info.value.file.endswith("dataset.yaml")
+
+
+# --------------------------------------------------------------------------------------------
+# length-unit plausibility: metres in a mm dataset, millimetres in an m one
+# --------------------------------------------------------------------------------------------
+
+
+def unit_cell(unit: str, xs: list[float], known: float | None = None,
+              position: float | None = None) -> tuple[str, dict[str, str]]:
+    """A bxp-like cell whose robot stream has translations (x, 0, 0) for x in xs, in `unit`;
+    optionally a known transform and a known point position of that x."""
+    value = ("" if known is None else
+             f"  - {{parent: base, child: stand, value: {{translation: [{known}, 0, 0], "
+             "quaternion_wxyz: [1, 0, 0, 0]}}\n")
+    pos = "" if position is None else f", position: [0, {position}, 0]"
+    yml = f"""\
+format: factorcal-dataset/1
+length_unit: {unit}
+transforms:
+  - {{parent: base, child: flange, stream: robot.csv}}
+  - {{parent: flange, child: image, unknown: true}}
+{value}sensors:
+  us: {{kind: ultrasound, frame: image, pixel_spacing: unknown}}
+targets:
+  cross: {{kind: point, frame: base{pos}}}
+observations:
+  - {{sensor: us, target: cross, file: us_points.csv, sigma_px: 0.5}}
+"""
+    robot = ROBOT_HEAD + "".join(f"{i},{x},0,0,1,0,0,0\n" for i, x in enumerate(xs))
+    # pixel coordinates are never read as lengths: huge u, v do not rescue a metres dataset
+    us = "t,u,v\n" + "".join(f"{i},600,900\n" for i in range(len(xs)))
+    return yml, {"robot.csv": robot, "us_points.csv": us}
+
+
+def unit_error(tmp_path: Path, *args, **kw) -> InputError:
+    root = write(tmp_path / f"c{len(list(tmp_path.iterdir()))}", *unit_cell(*args, **kw))
+    with pytest.raises(InputError) as info:
+        load_dataset(root)
+    assert info.value.field == "length_unit", str(info.value)
+    assert "\n" not in str(info.value)
+    return info.value
+
+
+def test_metres_in_a_mm_dataset_are_refused(tmp_path):
+    err = unit_error(tmp_path, "mm", [0.5, 1.23, -0.7])
+    assert str(err) == ("robot.csv: length_unit: expected mm lengths (the largest translation in "
+                        "the data is 1.23, which would make the cell 1.2 mm across: are these "
+                        "metres?)")
+    # the largest small length sits in dataset.yaml: that file is named
+    err = unit_error(tmp_path, "mm", [0.5], known=2.5)
+    assert err.file == "dataset.yaml" and "2.5" in str(err)
+    err = unit_error(tmp_path, "mm", [0.5], position=-3)
+    assert err.file == "dataset.yaml" and " 3," in str(err)
+
+
+def test_millimetres_in_an_m_dataset_are_refused(tmp_path):
+    err = unit_error(tmp_path, "m", [0.0, 812.5, 300])
+    assert err.file == "robot.csv"
+    assert "the largest translation in the data is 812.5" in str(err)
+    assert "millimetres?" in str(err)
+    err = unit_error(tmp_path, "m", [0.5], known=1200)
+    assert err.file == "dataset.yaml"
+
+
+def test_plausible_lengths_pass_the_unit_check(tmp_path):
+    def loads(*args, **kw):
+        root = write(tmp_path / f"ok{len(list(tmp_path.iterdir()))}", *unit_cell(*args, **kw))
+        return load_dataset(root)
+
+    # a 1 cm cell in mm, a 5 m cell in m, a small stream with a large known value
+    loads("mm", [0, MM_DATASET_MIN_EXTENT, 1])
+    loads("m", [0, M_DATASET_MAX_EXTENT, -M_DATASET_MAX_EXTENT])
+    loads("m", [0.001, 5.0])
+    loads("mm", [0.5, 1.0], known=400)
+    loads("mm", [0.5, 1.0], position=120)
+    # all-zero translations say nothing about the unit
+    loads("mm", [0, 0, 0])
 
 
 # --------------------------------------------------------------------------------------------
