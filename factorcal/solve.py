@@ -168,12 +168,14 @@ def residual_statistics(problem: Problem, values: dict):
         w = problem.weights[sl].reshape(grp.n, m)[:, 0]
         if grp.kind == "loop":
             label, source = grp.label, "transforms[%d]" % grp.chain[0][0]
-            lines = np.zeros(grp.n, dtype=int)
+            lines = key = np.zeros(grp.n, dtype=int)
         else:
             label, source = names[grp.obs.index], grp.obs.file
             lines = grp.obs.line[grp.rows]
+            sub = grp.obs.wire if grp.obs.wire is not None else grp.obs.corner
+            key = np.zeros(grp.n, dtype=int) if sub is None else sub[grp.rows]
         s = stats.setdefault(label, {"kind": grp.kind, "source": source, "m": m, "parts": [],
-                                     "z": [], "t": [], "w": [], "line": [],
+                                     "z": [], "t": [], "w": [], "line": [], "key": [],
                                      "chi2_inliers": 0.0, "dims_inliers": 0})
         n_rows = grp.n if grp.kind == "loop" else len(grp.obs.t)
         inlier = zrow <= robust_kernels.outlier_bound(m, n_rows)
@@ -184,11 +186,12 @@ def residual_statistics(problem: Problem, values: dict):
         s["t"].append(grp.t)
         s["w"].append(w)
         s["line"].append(lines)
+        s["key"].append(key)
     for s in stats.values():
         res = np.concatenate(s.pop("parts"))
-        for key in ("z", "t", "w", "line"):
+        for key in ("z", "t", "w", "line", "key"):
             s[key] = np.concatenate(s[key])
-        order = np.lexsort((s["line"], s["t"]))
+        order = np.lexsort((s.pop("key"), s["t"]))  # canonical, whatever the file's row order
         for key in ("z", "t", "w", "line"):
             s[key] = s[key][order]
         res = res[order]
@@ -226,13 +229,12 @@ def consistency_warnings(problem: Problem, stats: dict) -> list[str]:
         m = s["m"]
         n_out = int(np.sum(s["outlier"]))
         if n_out:
-            lines = s["line"][s["outlier"]]
-            where = (f"lines {', '.join(str(int(x)) for x in lines[:8])}"
-                     if s["kind"] != "loop" else
-                     f"t = {', '.join(f'{x:.3f}' for x in s['t'][s['outlier']][:8])} s")
-            more = " ..." if n_out > 8 else ""
+            times = np.unique(s["t"][s["outlier"]])
+            where = f"at t = {', '.join(f'{x:.3f}' for x in times[:8])} s"
+            more = f" and {len(times) - 8} more times" if len(times) > 8 else ""
             out.append(f"{label} ({s['source']}): {n_out} of {s['count']} rows are outliers "
-                       f"(z > {s['bound']:.1f}), {where}{more}")
+                       f"(z > {s['bound']:.1f}) {where}{more}; each is listed under outliers "
+                       "with its file line")
         dof = s["dims_inliers"] * shrink
         if dof < 1:
             continue
