@@ -203,13 +203,13 @@ def _us_sensor(w: RigWriter, spacing):
 # --- rigs ----------------------------------------------------------------------------------------
 
 
-def rig_bxp(rng, seed, n=50):
+def rig_bxp(rng, seed, n=50, max_tilt_deg=25.0):
     w = RigWriter("bxp", seed, rng)
     spacing = np.array(US_SPACING_MM) * MM
     R_fi, p_fi = _probe_image_offset(rng, 150.0)
     p_base_cross = np.array([0.5, 0.1, 0.05]) + rng.normal(size=3) * 0.01
     R_nominal = np.column_stack([[1, 0, 0], [0, 0, -1], [0, 1, 0]]).astype(float)  # depth down
-    R_bi, t_bi, uv = _point_views(rng, n, p_base_cross, R_nominal, spacing, 25.0)
+    R_bi, t_bi, uv = _point_views(rng, n, p_base_cross, R_nominal, spacing, max_tilt_deg)
     R_bf, t_bf = compose(R_bi, t_bi, *inverse(R_fi, p_fi))
     t = np.arange(n) * 1.0
     w.stream("base", "flange", "robot.csv", t, R_bf, t_bf, ROBOT_SIGMA)
@@ -389,9 +389,14 @@ def _camera_intrinsics(rng):
     }
 
 
-def _camera_views(rng, n, R_world_board, p_world_board, K, board_pts):
+def _camera_views(rng, n, R_world_board, p_world_board, K, board_pts, motion="free"):
     """Camera poses T_world_camera looking at the board from 0.35-0.6 m, tilted up to 35 deg,
-    with every corner inside the image (10 px margin)."""
+    with every corner inside the image (10 px margin).
+
+    ``motion``: ``free``; ``translation`` (every view keeps the first view's orientation: the
+    hand-eye translation is then unobservable); ``one_axis`` (every view is the first one
+    turned about the board's normal and shifted in its plane: planar motion, rotations about
+    parallel axes)."""
     Kmat = np.array([[K["fx"], 0, K["cx"]], [0, K["fy"], K["cy"]], [0, 0, 1.0]])
     dist = np.array(K["dist"])
     centre = board_pts.mean(axis=0)
@@ -411,12 +416,20 @@ def _camera_views(rng, n, R_world_board, p_world_board, K, board_pts):
         y = np.cross(z, x)
         R_bc = np.column_stack([x, y, z]) @ Rotation.from_euler(
             "z", rng.uniform(-30, 30), degrees=True).as_matrix()
+        if R_out and motion == "translation":
+            R_bc, c_board = first[0], first[1] + rng.uniform(-0.05, 0.05, size=3)
+        elif R_out and motion == "one_axis":
+            Rz = Rotation.from_euler("z", rng.uniform(-40, 40), degrees=True).as_matrix()
+            shift = np.array([*rng.uniform(-0.05, 0.05, size=2), 0.0])
+            R_bc, c_board = Rz @ first[0], Rz @ (first[1] - centre) + centre + shift
         R_cb, t_cb = inverse(R_bc, c_board)
         uv, _ = cv2.projectPoints(board_pts, cv2.Rodrigues(R_cb)[0], t_cb, Kmat, dist)
         uv = uv.reshape(-1, 2)
         if (uv.min(axis=0) < 10).any() or (uv[:, 0] > CAMERA_SIZE[0] - 10).any() or (
                 uv[:, 1] > CAMERA_SIZE[1] - 10).any():
             continue
+        if not R_out:
+            first = (R_bc, c_board)
         R_wc, t_wc = compose(R_world_board, p_world_board, R_bc, c_board)
         R_out.append(R_wc)
         t_out.append(t_wc)
@@ -444,14 +457,14 @@ def _board_target(w: RigWriter):
                           "cols": BOARD["cols"], "square": BOARD["square_mm"]}
 
 
-def rig_handeye(rng, seed, n=20):
+def rig_handeye(rng, seed, n=20, motion="free"):
     w = RigWriter("handeye", seed, rng)
     K = _camera_intrinsics(rng)
     pts = _board_points(BOARD["rows"], BOARD["cols"], BOARD["square_mm"] * MM)
     R_bb = Rotation.from_euler("xyz", [180, 0, rng.uniform(-30, 30)], degrees=True).as_matrix()
     p_bb = np.array([0.6, -0.1, 0.0]) + rng.normal(size=3) * 0.02
     R_fc, p_fc = _hand_camera(rng)
-    R_bc, t_bc, uv = _camera_views(rng, n, R_bb, p_bb, K, pts)
+    R_bc, t_bc, uv = _camera_views(rng, n, R_bb, p_bb, K, pts, motion)
     R_bf, t_bf = compose(R_bc, t_bc, *inverse(R_fc, p_fc))
     t = np.arange(n) * 1.0
     w.stream("base", "flange", "robot.csv", t, R_bf, t_bf, ROBOT_SIGMA)

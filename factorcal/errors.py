@@ -16,9 +16,16 @@ class InputError(Exception):
         self.expected = str(expected)
         self.got = got
         msg = f"{self.file}: {self.field}: expected {self.expected}"
-        if got is not None:
+        if isinstance(got, Finding):
+            msg += f", but {got}"  # the engine's own diagnosis, shown whole
+        elif got is not None:
             text = repr(got) if isinstance(got, str) else str(got)
             if len(text) > 80:
                 text = text[:77] + "..."
             msg += f", got {text}"
         super().__init__(msg)
+
+
+class Finding(str):
+    """A diagnosis of the engine's (not a quoted piece of the user's data): InputError shows it
+    whole and unquoted."""

@@ -35,6 +35,11 @@ MIN_VIEWS = 3
 LMEDS_TRIALS = 200
 INLIER_CUT = 3.0
 INLIER_ROUNDS = 3
+#: Camera start: corners beyond the cut (robust sigmas, at least MIN_CUT_PX) are dropped and
+#: the calibration redone this many times; PnP RANSAC threshold.
+CAMERA_INLIER_ROUNDS = 2
+MIN_CUT_PX = 2.0
+PNP_RANSAC_PX = 3.0
 
 
 def initial_values(problem: Problem) -> dict:
@@ -137,9 +142,18 @@ def _camera_views(problem: Problem, init: dict) -> list:
                     int(np.ceil(uv_all[:, 0].max() + uv_all[:, 0].min())),
                     int(np.ceil(uv_all[:, 1].max() + uv_all[:, 1].min())),
                 )
-            obj = [v[2].astype(np.float32) for v in per_view]
-            img = [v[3].astype(np.float32).reshape(-1, 1, 2) for v in per_view]
-            _, Kmat, dist, rvecs, tvecs = cv2.calibrateCamera(obj, img, size, None, None)
+            keep = [np.ones(len(v[2]), bool) for v in per_view]
+            for _ in range(CAMERA_INLIER_ROUNDS + 1):
+                # calibrate, then drop corners far off the fit (mis-detections) and again
+                obj = [v[2][k].astype(np.float32) for v, k in zip(per_view, keep)]
+                img = [v[3][k].astype(np.float32).reshape(-1, 1, 2)
+                       for v, k in zip(per_view, keep)]
+                _, Kmat, dist, rvecs, tvecs = cv2.calibrateCamera(obj, img, size, None, None)
+                err = [np.linalg.norm(cv2.projectPoints(v[2].astype(np.float32), rv, tv, Kmat,
+                                                        dist)[0].reshape(-1, 2) - v[3], axis=1)
+                       for v, rv, tv in zip(per_view, rvecs, tvecs)]
+                cut = max(INLIER_CUT * 1.4826 * np.median(np.concatenate(err)), MIN_CUT_PX)
+                keep = [e <= cut for e in err]
             dist = np.asarray(dist, float).reshape(-1)
             K = np.array([Kmat[0, 0], Kmat[1, 1], Kmat[0, 2], Kmat[1, 2], *dist[:5]])
             init[f"intrinsics/{sensor_name}"] = K
@@ -150,7 +164,9 @@ def _camera_views(problem: Problem, init: dict) -> list:
             Kmat = np.array([[K[0], 0, K[2]], [0, K[1], K[3]], [0, 0, 1.0]])
             poses = []
             for _, _, obj, img in per_view:
-                ok, rv, tv = cv2.solvePnP(obj, img, Kmat, K[4:], flags=cv2.SOLVEPNP_IPPE)
+                # RANSAC against mis-detected corners, then refined on its inliers
+                ok, rv, tv, _ = cv2.solvePnPRansac(obj, img, Kmat, K[4:],
+                                                   reprojectionError=PNP_RANSAC_PX)
                 if not ok:
                     ok, rv, tv = cv2.solvePnP(obj, img, Kmat, K[4:])
                 poses.append((cv2.Rodrigues(rv)[0], np.asarray(tv, float).reshape(3)))

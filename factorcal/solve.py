@@ -13,8 +13,9 @@ from scipy.stats import chi2
 from .dataset import load_dataset
 from .engine import ROW_DIM, Problem, make_factor, read_values, write_values
 from . import robust as robust_kernels
-from .errors import InputError
+from .errors import Finding, InputError
 from .initialize import initial_values
+from .observability import analyse, sanitized, stream_motion_causes
 
 LM_MAX_ITERATIONS = 100
 LM_RELATIVE_TOL = 1e-10
@@ -61,6 +62,7 @@ def calibrate(dataset, *, robust: str = "trim", progress=None) -> Solution:
     start = time.perf_counter()
     problem = Problem(ds)
     init = initial_values(problem)
+    _refuse_unobservable(problem, sanitized(problem, init))
     graph = gtsam.NonlinearFactorGraph()
     graph.add(make_factor(problem))
     values = write_values(problem, init)
@@ -96,7 +98,9 @@ def calibrate(dataset, *, robust: str = "trim", progress=None) -> Solution:
     cov = {name: joint[sl, sl] for name, sl in problem.var_cols.items()}
     stats, chi2_value = residual_statistics(problem, est)
     dof = problem.n_residuals - problem.n_params
-    warnings = consistency_warnings(problem, stats)
+    findings = analyse(problem, est)
+    _refuse_unobservable(problem, est, findings)
+    warnings = [f"weak: {f.text}" for f in findings] + consistency_warnings(problem, stats)
     return Solution(
         problem=problem,
         values=est,
@@ -113,6 +117,16 @@ def calibrate(dataset, *, robust: str = "trim", progress=None) -> Solution:
         robust=robust,
         warnings=warnings,
     )
+
+
+def _refuse_unobservable(problem, values, findings=None):
+    findings = analyse(problem, values) if findings is None else findings
+    bad = [f for f in findings if f.severity == "unobservable"]
+    if bad:
+        causes = stream_motion_causes(problem)
+        text = bad[0].text + (f"; {'; '.join(causes)}" if causes else "")
+        raise InputError("dataset.yaml", "observations", "data that determine every unknown",
+                         Finding(text))
 
 
 def _levenberg_marquardt(graph, values):
