@@ -32,7 +32,7 @@ import numpy as np
 
 from factorcal.factors import camera_corner, point_pair, pose_loop, us_point, us_wire
 
-from .errors import InputError
+from .errors import Finding, InputError
 from .frames import Chain, FrameGraph
 from .lie import adjoint, compose, inverse
 
@@ -105,7 +105,7 @@ class Problem:
                 "observations",
                 f"at least {self.n_params} residuals for the {self.n_params} unknowns "
                 f"({', '.join(self.variables)})",
-                f"{self.n_residuals}",
+                Finding(f"there are {self.n_residuals}"),
             )
         #: Robust re-weighting: a row with weight w is treated as if its variance were 1/w
         #: times larger (IRLS by variance inflation, works inside correlated noise blocks).
@@ -163,7 +163,7 @@ class Problem:
                 f"observations[{obs.index}]",
                 f"a chain of transforms from sensor frame '{sensor.frame}' "
                 f"to target frame '{target.frame}'",
-                "none joins them",
+                Finding("no transforms join them"),
             )
         missing = [
             g.edge(i).stream.file
@@ -174,7 +174,7 @@ class Problem:
             obs.file,
             f"line {int(obs.line[row])}, column t",
             f"a sample of {', '.join(missing)} at t = {obs.t[row]:.6f} s (within 1e-6 s)",
-            "no sample at that time",
+            Finding("there is none"),
         )
 
     # --- loop groups ---------------------------------------------------------------------------
@@ -201,7 +201,7 @@ class Problem:
                     f"transforms[{cycle[0][0]}].sigma",
                     "a non-zero sigma on a stream that closes a cycle "
                     f"({', '.join(g.name(i) for i, _ in cycle)})",
-                    "zero noise",
+                    Finding("zero noise"),
                 )
             self.groups.append(grp)
 
