@@ -97,7 +97,11 @@ def main(argv=None):
     p.add_argument("--rigs", default=",".join(RIGS))
     p.add_argument("--scaling", action="store_true",
                    help="also time zphantom_tracked at 300 ... 10,000 frames")
+    p.add_argument("--outliers", type=float, default=0.0,
+                   help="instead: error with this fraction of gross outliers vs clean, per rig")
     args = p.parse_args(argv)
+    if args.outliers > 0:
+        return outlier_table(args.rigs.split(","), args.seeds, args.outliers)
     with tempfile.TemporaryDirectory() as tmp:
         print(f"Monte Carlo, {args.seeds} seeds per rig: RMS error against truth, RMS of the "
               "reported 1-sigma, mean NEES [99 % band]\n")
@@ -122,6 +126,34 @@ def main(argv=None):
                 print(f"| {n} | {runs[0][0].problem.n_residuals} | "
                       f"{np.median([r[2] for r in runs]):.2f} s | {runs[0][0].iterations} |",
                       flush=True)
+
+
+def outlier_table(rigs, seeds: int, fraction: float):
+    print(f"Gross outliers ({fraction:.0%} of the measurements moved 15-150 px, or stream "
+          f"samples 5-20 mm / 2-5 deg), {seeds} seeds, default robust kernel (trim): RMS error "
+          "with outliers / clean\n")
+    print("| rig | unknown | clean | with outliers | ratio (trans, rot) |")
+    print("|---|---|---|---|---|")
+    with tempfile.TemporaryDirectory() as tmp:
+        for rig in rigs:
+            rms = {}
+            for case, f in (("clean", 0.0), ("outliers", fraction)):
+                errs: dict[str, list] = {}
+                for seed in range(seeds):
+                    d = Path(tmp) / f"{rig}_{case}_{seed}"
+                    simulate(rig, d, seed=seed, outliers=f)
+                    sol = calibrate(d)
+                    truth = yaml.safe_load((d / "truth.yaml").read_text())
+                    for v in sol.problem.variables.values():
+                        if v.kind == "pose":
+                            errs.setdefault(v.name, []).append(variable_error(sol, v, truth))
+                rms[case] = {n: (np.sqrt(np.mean(np.sum(np.square(e)[:, 3:], 1))) / MM,
+                                 np.degrees(np.sqrt(np.mean(np.sum(np.square(e)[:, :3], 1)))))
+                             for n, e in errs.items()}
+            for n, (tc, rc) in rms["clean"].items():
+                to, ro = rms["outliers"][n]
+                print(f"| {rig} | {n} | {tc:.3f} mm / {rc:.3f} deg | {to:.3f} mm / {ro:.3f} deg "
+                      f"| {to / tc:.2f}, {ro / rc:.2f} |", flush=True)
 
 
 if __name__ == "__main__":
