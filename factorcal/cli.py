@@ -36,6 +36,13 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("out_dir", type=Path)
     s.add_argument("--seed", type=int, default=0)
 
+    e = sub.add_parser("export", help="write a result in a format other tools read")
+    e.add_argument("result", type=Path, help="result.yaml (or the folder holding it)")
+    e.add_argument("--to", required=True, dest="fmt",
+                   help="plus, easy_handeye, easy_handeye2, ros1, ros2, urdf, itk or json")
+    e.add_argument("--transform", help="which T_parent_child (default: the obvious one)")
+    e.add_argument("--out", type=Path, help="output file (default: beside the result)")
+
     d = sub.add_parser("demo", help="calibrate the bundled default dataset")
     d.add_argument("--out", type=Path, default=Path("factorcal-demo"),
                    help="output directory (default ./factorcal-demo)")
@@ -51,6 +58,12 @@ def main(argv=None) -> int:
             return _calibrate(args.dataset, args.out, args.quiet, args.robust)
         if args.command == "simulate":
             return _simulate(args.rig, args.out_dir, args.seed)
+        if args.command == "export":
+            from .export import export
+
+            result = args.result / "result.yaml" if args.result.is_dir() else args.result
+            print(f"wrote {export(result, args.fmt, transform=args.transform, out=args.out)}")
+            return 0
         if args.command == "demo":
             from factorcal.datasets import default_dataset
 

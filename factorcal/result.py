@@ -69,9 +69,15 @@ def result_document(solution) -> dict:
         x, cov = solution.values[v.name], solution.covariance[v.name]
         std = np.sqrt(np.diag(cov))
         if v.kind == "pose":
-            transforms[v.name] = pose_entry(x[0], x[1], cov, scale)
+            e = problem.graph.edge(v.ref)
+            transforms[v.name] = {"parent": e.parent, "child": e.child,
+                                  **pose_entry(x[0], x[1], cov, scale)}
         elif v.kind == "spacing":
-            spacing[v.ref] = {"value": _list(x / scale), "std": _list(std / scale)}
+            sensor = ds.sensors[v.ref]
+            spacing[v.ref] = {"frame": sensor.frame, "value": _list(x / scale),
+                              "std": _list(std / scale)}
+            if sensor.image_size is not None:
+                spacing[v.ref]["image_size"] = [int(n) for n in sensor.image_size]
         elif v.kind == "point":
             points[v.ref] = {"value": _list(x / scale), "std": _list(std / scale)}
         elif v.kind == "intrinsics":
