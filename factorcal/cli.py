@@ -43,6 +43,11 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--transform", help="which T_parent_child (default: the obvious one)")
     e.add_argument("--out", type=Path, help="output file (default: beside the result)")
 
+    i = sub.add_parser("import-plus", help="turn a PLUS recording into a factorcal dataset")
+    i.add_argument("config", type=Path, help="PLUS device-set config XML")
+    i.add_argument("sequence", type=Path, help="PLUS sequence metafile (.igs.mha / .seq.mha)")
+    i.add_argument("out_dir", type=Path)
+
     d = sub.add_parser("demo", help="calibrate the bundled default dataset")
     d.add_argument("--out", type=Path, default=Path("factorcal-demo"),
                    help="output directory (default ./factorcal-demo)")
@@ -63,6 +68,12 @@ def main(argv=None) -> int:
 
             result = args.result / "result.yaml" if args.result.is_dir() else args.result
             print(f"wrote {export(result, args.fmt, transform=args.transform, out=args.out)}")
+            return 0
+        if args.command == "import-plus":
+            from .plus import import_plus
+
+            out = import_plus(args.config, args.sequence, args.out_dir)
+            print(f"dataset: {out / 'dataset.yaml'}")
             return 0
         if args.command == "demo":
             from factorcal.datasets import default_dataset

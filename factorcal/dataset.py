@@ -80,7 +80,7 @@ _OBS_KEYS = {
     "point_pair": ("sensor", "target", "file", "sigma"),
 }
 _TOP_KEYS = ("format", "length_unit", "transforms", "sensors", "targets", "observations",
-             "description", "name")
+             "description", "name", "images")
 
 
 # --------------------------------------------------------------------------------------------
@@ -183,6 +183,9 @@ class Dataset:
     observations: list[Observation]
     name: str | None = None
     description: str | None = None
+    #: raw images for the image pipelines (``images:``): a folder of PNGs named by timestamp or
+    #: a PLUS sequence metafile, as ``dataset dir / images``; None when the dataset has none
+    images: Path | None = None
 
     def to_unit(self, x):
         """SI metres -> the dataset's length unit (for writing results)."""
@@ -818,6 +821,53 @@ def _observations(ctx: _Ctx, root: Path, v, sensors: dict[str, Sensor],
     return out
 
 
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_IMAGES_WHAT = ("a folder of PNG images named by timestamp (e.g. 12.345.png) or a PLUS sequence "
+                "metafile (.mha), as a path relative to the dataset directory")
+
+
+def _images(ctx: _Ctx, root: Path, v) -> Path:
+    """``images:``: a folder holding PNGs whose names are timestamps in seconds, or a PLUS
+    sequence metafile (``.mha``, a MetaImage header first). Only checked to exist and look
+    right; the image pipelines read it."""
+    rel = ctx.string(v, "images", _IMAGES_WHAT)
+    if Path(rel).is_absolute():
+        raise ctx.err("images", _IMAGES_WHAT, _Shown(f"{rel!r}, an absolute path"))
+    p = root / rel
+    if not p.exists():
+        raise ctx.err("images", _IMAGES_WHAT, _Shown(f"{rel!r}, which does not exist"))
+    if p.is_dir():
+        pngs = [f for f in p.iterdir() if f.suffix.lower() == ".png" and f.is_file()]
+        if not pngs:
+            raise ctx.err("images", _IMAGES_WHAT, _Shown(f"{rel!r}, a folder without PNG files"))
+        for f in sorted(pngs):
+            try:
+                ok = math.isfinite(float(f.stem))
+            except ValueError:
+                ok = False
+            if not ok:
+                raise ctx.err("images", "PNG files named by their timestamp in seconds "
+                              "(e.g. 12.345.png)", _Shown(f"{rel}/{f.name}"))
+            with open(f, "rb") as fh:  # the signature only: cheap for thousands of frames
+                magic = fh.read(len(PNG_SIGNATURE))
+            if magic != PNG_SIGNATURE:
+                raise InputError(f"{rel}/{f.name}", "images",
+                                 "a PNG image (file signature 89 50 4E 47 0D 0A 1A 0A)",
+                                 _Shown("a file that is not a PNG image"))
+        return p
+    if not p.name.lower().endswith(".mha"):
+        raise ctx.err("images", _IMAGES_WHAT, _Shown(f"{rel!r}, neither a folder nor a .mha file"))
+    try:
+        with open(p, "rb") as fh:
+            head = fh.read(64)
+    except OSError as e:
+        raise ctx.err("images", f"{_IMAGES_WHAT} (readable)", _Shown(e.strerror or str(e))) from None
+    if not head.lstrip().startswith(b"ObjectType"):
+        raise ctx.err("images", "a sequence metafile starting with a MetaImage header "
+                      "('ObjectType = Image')", _Shown(f"{rel!r}, which does not"))
+    return p
+
+
 def _check_unique(tab: _Table, t: np.ndarray, idx: np.ndarray | None, idx_name: str) -> None:
     """Refuse a repeated row key: (t, corner), (t, wire), or t alone."""
     if idx is None:
@@ -919,6 +969,8 @@ def load_dataset(path: str | Path) -> Dataset:
                 raise ctx.err(f"{kind}.{n}.frame", "a frame that some entry of transforms joins",
                               item.frame)
     observations = _observations(ctx, path, doc["observations"], sensors, targets)
+    images = _images(ctx, path, doc["images"]) if "images" in doc else None
     _check_length_unit(unit, ctx.scale, edges, targets)
     return Dataset(path=path, length_unit=unit, scale=ctx.scale, edges=edges, sensors=sensors,
-                   targets=targets, observations=observations, name=name, description=description)
+                   targets=targets, observations=observations, name=name, description=description,
+                   images=images)

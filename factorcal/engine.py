@@ -97,6 +97,13 @@ class Problem:
         self._make_observation_groups()
         self._make_loop_groups()
         if not self.groups:
+            if getattr(dataset, "images", None) is not None:
+                raise InputError(
+                    "dataset.yaml", "observations",
+                    "observation CSVs", Finding(
+                        f"the dataset carries only raw images ({dataset.images.name}); this "
+                        "version does not segment images yet: give the observations as CSV "
+                        "(t,u,v,wire for wires)"))
             raise InputError("dataset.yaml", "observations", "at least one observation row")
         self._layout()
         if self.n_residuals < self.n_params:

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import gtsam
 import numpy as np
+import pytest
 import yaml
 from scipy.spatial.transform import Rotation
 from scipy.stats import chi2
@@ -132,3 +133,32 @@ def test_unknown_rig_is_refused(tmp_path):
     proc = run_cli("simulate", "no_such_rig", tmp_path)
     assert proc.returncode == EXIT_BAD_INPUT
     assert "bxp" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+
+
+PLUS_DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "plus_fcal_nwire"
+
+
+@pytest.mark.skipif(not PLUS_DATA.is_dir(), reason="PLUS recordings not found under shared/data")
+def test_truncated_plus_metafile_is_refused(tmp_path):
+    seq = PLUS_DATA / "fCal_Test_Calibration_3NWires_fCal2.0.igs.mha"
+    cut = tmp_path / "cut.igs.mha"
+    cut.write_bytes(seq.read_bytes()[:200_000])  # header whole, pixel data cut short
+    proc = run_cli("import-plus", PLUS_DATA / "PlusDeviceSet_fCal_Sim_SpatialCalibration_2.0.xml",
+                   cut, tmp_path / "out")
+    assert proc.returncode == EXIT_BAD_INPUT and "Traceback" not in proc.stderr
+    [line] = proc.stderr.strip().splitlines()
+    assert "cut.igs.mha" in line and "pixel data" in line and "truncated" in line
+    assert not (tmp_path / "out").exists()
+
+
+def test_image_that_is_not_an_image_is_refused(tmp_path):
+    simulate("bxp", tmp_path, seed=0)
+    (tmp_path / "images").mkdir()
+    (tmp_path / "images" / "0.000000.png").write_text("this is not an image\n")
+    doc = yaml.safe_load((tmp_path / "dataset.yaml").read_text())
+    doc["images"] = "images"
+    (tmp_path / "dataset.yaml").write_text(yaml.safe_dump(doc, sort_keys=False))
+    proc = run_cli("calibrate", tmp_path, "--out", tmp_path / "out")
+    assert proc.returncode == EXIT_BAD_INPUT
+    [line] = proc.stderr.strip().splitlines()
+    assert "images/0.000000.png" in line and "not a PNG image" in line

@@ -271,6 +271,63 @@ observations: []
     np.testing.assert_allclose(ds.edges[1].stream.p[1], [0.5, 0, 0])
 
 
+def _image_cell(root: Path, images: str, observations: str = "[]") -> Path:
+    """A tracked-probe cell whose observations are still to come from raw images."""
+    yml = f"""\
+format: factorcal-dataset/1
+length_unit: mm
+images: {images}
+transforms:
+  - {{parent: tracker, child: probe, stream: probe.csv}}
+  - {{parent: probe, child: image, unknown: true}}
+  - {{parent: tracker, child: phantom, value: {{translation: [0, 0, 100], quaternion_wxyz: [1, 0, 0, 0]}}}}
+sensors:
+  us: {{kind: ultrasound, frame: image, pixel_spacing: unknown}}
+targets:
+  zph: {{kind: wires, frame: phantom, wires: [[[0, 0, 0], [0, 40, 0]]]}}
+observations: {observations}
+"""
+    csv_text = "t,x,y,z,qw,qx,qy,qz\n0,100,0,0,1,0,0,0\n1.5,100,10,0,1,0,0,0\n"
+    return write(root, yml, {"probe.csv": csv_text})
+
+
+def test_images_key_names_a_png_folder_or_a_metafile(tmp_path):
+    root = _image_cell(tmp_path / "png", "frames")
+    (root / "frames").mkdir()
+    for name in ("0.png", "1.5.png", "notes.txt"):
+        (root / "frames" / name).write_bytes(b"\x89PNG\r\n\x1a\n")
+    ds = load_dataset(root)
+    assert ds.images == root / "frames" and ds.observations == []
+
+    root = _image_cell(tmp_path / "mha" / "ds", "../rec.igs.mha")  # beside the dataset is fine
+    (tmp_path / "mha" / "rec.igs.mha").write_text("ObjectType = Image\nNDims = 3\n")
+    assert load_dataset(root).images == root / "../rec.igs.mha"
+
+    assert load_dataset(write(tmp_path / "plain", *dataset_files())).images is None
+
+
+@pytest.mark.parametrize("images, make, got", [
+    ("frames", None, "does not exist"),
+    ("/abs/rec.mha", None, "absolute path"),
+    ("frames", lambda r: (r / "frames").mkdir(), "without PNG files"),
+    ("frames", lambda r: ((r / "frames").mkdir(), (r / "frames" / "first.png").write_bytes(b"")),
+     "frames/first.png"),
+    ("rec.txt", lambda r: (r / "rec.txt").write_text("ObjectType = Image\n"), "neither"),
+    ("rec.mha", lambda r: (r / "rec.mha").write_bytes(b"\x89PNG\r\n"), "does not"),
+    ("[1, 2]", None, "a list"),
+    ("''", None, "''"),
+])
+def test_bad_images_key(tmp_path, images, make, got):
+    root = _image_cell(tmp_path, images)
+    if make is not None:
+        make(root)
+    with pytest.raises(InputError) as info:
+        load_dataset(root)
+    err = info.value
+    assert (err.file, err.field) == ("dataset.yaml", "images"), str(err)
+    assert got in str(err) and str(err).startswith("dataset.yaml: images: expected ")
+
+
 def test_ten_thousand_rows_load(tmp_path):
     """Large files load with every row intact (speed belongs to the benchmark, not the tests)."""
     yml, files = dataset_files()
