@@ -23,6 +23,7 @@ import yaml
 from scipy.spatial.transform import Rotation
 
 from factorcal.errors import InputError
+from factorcal.errors import Shown as _Shown
 
 __all__ = [
     "FORMAT",
@@ -221,19 +222,6 @@ def quat_wxyz_to_matrix(q: np.ndarray) -> np.ndarray:
     conversion; SciPy takes scalar-last, hence the roll)."""
     q = np.asarray(q, dtype=float)
     return Rotation.from_quat(np.roll(q, -1, axis=-1)).as_matrix()
-
-
-class _Shown:
-    """A ``got`` value shown as is (InputError would repr() a str)."""
-
-    def __init__(self, text: str):
-        self.text = text
-
-    def __str__(self) -> str:
-        return self.text
-
-    def __repr__(self) -> str:
-        return self.text
 
 
 _MISSING = _Shown("nothing (the key is missing)")

@@ -26,6 +26,18 @@ class InputError(Exception):
         super().__init__(msg)
 
 
+class Shown:
+    """A ``got`` text shown as it is: not quoted as a piece of the user's data would be."""
+
+    def __init__(self, text: str):
+        self.text = text
+
+    def __str__(self) -> str:
+        return self.text
+
+    __repr__ = __str__
+
+
 class Finding(str):
     """A diagnosis of the engine's (not a quoted piece of the user's data): InputError shows it
     whole and unquoted."""

@@ -44,6 +44,7 @@ import yaml
 from scipy.spatial.transform import Rotation
 
 from factorcal.errors import InputError
+from factorcal.errors import Shown as _Shown
 
 __all__ = [
     "ROT_TOL",
@@ -74,18 +75,6 @@ _FRAME_KEY = re.compile(r"Seq_Frame(\d+)_(.+)")
 _KEY = re.compile(r"\S+")
 # the header's last line; the pixel data start right after its newline
 _HEADER_END = re.compile(rb"(?m)^[ \t]*ElementDataFile[ \t]*=[ \t]*([^\r\n]*?)[ \t]*(?:\r?\n|\Z)")
-
-
-class _Shown:
-    """A ``got`` value shown as is (InputError would repr() a str)."""
-
-    def __init__(self, text: str):
-        self.text = text
-
-    def __str__(self) -> str:
-        return self.text
-
-    __repr__ = __str__
 
 
 _MISSING = _Shown("nothing (the field is missing)")
