@@ -47,17 +47,18 @@ class Solution:
     warnings: list = field(default_factory=list)
 
 
-def calibrate(dataset, *, robust: str = "trim", progress=None) -> Solution:
+def calibrate(dataset, *, robust: str = "trim") -> Solution:
     """Calibrate a ``factorcal-dataset/1`` directory (or a loaded Dataset).
 
     ``robust``: ``trim`` (default: Huber, then rows beyond the 99.9 % bound of a correct model
     get weight 0 and the rest full weight, from the Huber solution), ``huber``, ``cauchy``
-    (Huber first, then the redescending Cauchy kernel from the Huber solution) or ``none``. Weights are iterated to a fixed point (IRLS,
-    each step a full LM solve with fixed weights, so LM always sees a consistent cost).
+    (Huber first, then the redescending Cauchy kernel from the Huber solution) or ``none``.
+    Weights are iterated to a fixed point (IRLS, each round a full LM solve with the weights
+    held fixed, so LM always sees a consistent cost).
     """
     if robust not in robust_kernels.KERNELS:
-        raise InputError("command line", "--robust", f"one of {', '.join(robust_kernels.KERNELS)}",
-                         robust)
+        raise InputError("command line", "--robust",
+                         f"one of {', '.join(robust_kernels.KERNELS)}", robust)
     ds = load_dataset(dataset) if isinstance(dataset, (str, Path)) else dataset
     start = time.perf_counter()
     problem = Problem(ds)
@@ -71,35 +72,35 @@ def calibrate(dataset, *, robust: str = "trim", progress=None) -> Solution:
               "trim": ["huber", "trim"]}[robust]
     iterations = 0
     for kernel in stages:
-        for _ in range(IRLS_MAX_ROUNDS):
+        for round_ in range(IRLS_MAX_ROUNDS):
             # weights from the current estimate (the closed-form start first), then LM with
             # them held fixed: a gross outlier never gets full weight, not even in step one
             z, m = row_sizes(problem, read_values(problem, values))
             w = robust_kernels_weights(z, m, kernel)
             change = float(np.max(np.abs(w - problem.weights))) if len(w) else 0.0
             problem.weights = w
-            if change < IRLS_WEIGHT_TOL and iterations > 0:
+            if round_ > 0 and change < IRLS_WEIGHT_TOL:
                 break
             values, n_it = _levenberg_marquardt(graph, values)
-            iterations += n_it + 1
+            iterations += n_it
     final_error = graph.error(values)
+    est = read_values(problem, values)
+    findings = analyse(problem, est)  # before the marginals: a singular system is named
+    _refuse_unobservable(problem, est, findings)
     try:
         marginals = gtsam.Marginals(graph, values)
         keys = gtsam.KeyVector([v.key for v in problem.variables.values()])
         joint = marginals.jointMarginalCovariance(keys).fullMatrix()
     except RuntimeError as err:
         raise InputError(
-            str(ds.path / "dataset.yaml"),
+            "dataset.yaml",
             "observations",
             "data that determine every unknown",
-            f"the information matrix is singular ({str(err).splitlines()[0]})",
+            Finding(f"the information matrix is singular ({str(err).splitlines()[0]})"),
         ) from None
-    est = read_values(problem, values)
     cov = {name: joint[sl, sl] for name, sl in problem.var_cols.items()}
     stats, chi2_value = residual_statistics(problem, est)
     dof = problem.n_residuals - problem.n_params
-    findings = analyse(problem, est)
-    _refuse_unobservable(problem, est, findings)
     warnings = [f"weak: {f.text}" for f in findings] + consistency_warnings(problem, stats)
     return Solution(
         problem=problem,
