@@ -196,7 +196,8 @@ def _us_rows(t, uv, rng, wire=None):
 
 
 def _us_sensor(w: RigWriter, spacing):
-    w.sensors["us"] = {"kind": "ultrasound", "frame": "image", "pixel_spacing": "unknown"}
+    w.sensors["us"] = {"kind": "ultrasound", "frame": "image", "pixel_spacing": "unknown",
+                       "image_size": list(US_SIZE)}
     w.truth["pixel_spacing"]["us"] = [float(s / MM) for s in spacing]
 
 

@@ -10,6 +10,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from .errors import Finding
+
 EXIT_BAD_INPUT = 2
 
 
@@ -48,6 +50,16 @@ def _parser() -> argparse.ArgumentParser:
     i.add_argument("sequence", type=Path, help="PLUS sequence metafile (.igs.mha / .seq.mha)")
     i.add_argument("out_dir", type=Path)
 
+    r = sub.add_parser("report", help="write report.html (figures embedded) and report.md")
+    r.add_argument("result_dir", type=Path, help="folder holding result.yaml")
+
+    t = sub.add_parser("detect", help="segment a dataset's raw images into observation CSVs "
+                       "(N-wire phantoms in PLUS recordings)")
+    t.add_argument("dataset", type=Path, help="dataset made by factorcal import-plus")
+    t.add_argument("--config", type=Path, help="PLUS config XML (default: the imported one)")
+    t.add_argument("--sigma-px", type=float, default=1.0,
+                   help="detection noise written with the observation (px, default 1)")
+
     d = sub.add_parser("demo", help="calibrate the bundled default dataset")
     d.add_argument("--out", type=Path, default=Path("factorcal-demo"),
                    help="output directory (default ./factorcal-demo)")
@@ -75,6 +87,20 @@ def main(argv=None) -> int:
             out = import_plus(args.config, args.sequence, args.out_dir)
             print(f"dataset: {out / 'dataset.yaml'}")
             return 0
+        if args.command == "report":
+            html, md = _report(args.result_dir)
+            print(f"report: {html}\nsummary: {md}")
+            return 0
+        if args.command == "detect":
+            from .detect_wires import write_observations
+
+            summary = write_observations(args.dataset, args.config, sigma_px=args.sigma_px)
+            print(f"frames with all wires found: {summary['found']} of {summary['usable']} "
+                  f"usable ({summary['ms_per_frame']:.1f} ms per frame)")
+            for reason, count in summary.get("reasons", {}).items():
+                print(f"  rejected ({reason}): {count}")
+            print(f"observations: {args.dataset / summary['file']}")
+            return 0
         if args.command == "demo":
             from factorcal.datasets import default_dataset
 
@@ -92,13 +118,25 @@ def _calibrate(dataset: Path, out: Path, quiet: bool, robust: str = "trim") -> i
 
     solution = calibrate(dataset, robust=robust)
     path = write_result(solution, out)
+    html, _ = _report(out)
     if not quiet:
         for line in summary_lines(solution):
             print(line)
+        print(f"report: {html}")
     for line in solution.warnings:
         print(f"warning: {line}", file=sys.stderr)
     print(f"result: {path}")
     return 0
+
+
+def _report(result_dir: Path):
+    from .errors import InputError
+    from .report_html import write_report
+
+    if not (Path(result_dir) / "result.yaml").is_file():
+        raise InputError(str(result_dir), "result.yaml", "a folder holding result.yaml",
+                         Finding("there is none"))
+    return write_report(result_dir)
 
 
 def _simulate(rig: str, out_dir: Path, seed: int) -> int:

@@ -111,7 +111,7 @@ def test_bad_input_exit_2_one_line_and_previous_result_intact(tmp_path):
     assert len(msg) == 1 and "Traceback" not in proc.stderr
     assert "robot.csv" in msg[0] and "line 3" in msg[0]
     assert (out / "result.yaml").read_bytes() == before
-    assert sorted(p.name for p in out.iterdir()) == ["result.yaml"]  # no temporary left
+    assert not [p.name for p in out.iterdir() if p.name.startswith(".")]  # no temporary left
 
 
 def test_observation_without_stream_sample_is_refused(tmp_path):

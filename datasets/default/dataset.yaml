@@ -46,6 +46,9 @@ sensors:
     kind: ultrasound
     frame: image
     pixel_spacing: unknown
+    image_size:
+    - 640
+    - 480
 targets:
   zph:
     kind: wires

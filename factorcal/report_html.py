@@ -1,0 +1,563 @@
+"""A self-contained HTML (and Markdown) report of a ``factorcal-result/1`` file.
+
+``write_report(result_dir)`` reads only ``result_dir/result.yaml`` (so it works on a result
+written anywhere) and writes ``report.html`` -- one file, figures embedded as base64 PNG, no
+external resources -- and ``report.md`` with the same numbers, whose figures are the
+``report_*.png`` files written beside it. Every file is written atomically (temp + rename).
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import io
+import math
+import os
+import re
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+#: 95 % two-sided bound of a normal variable, in sigmas.
+Z95 = 1.96
+#: Image size assumed for the pixel-error map when the result does not give one.
+DEFAULT_IMAGE_SIZE = (640, 480)
+PARAM_LABELS = ("rx", "ry", "rz", "tx", "ty", "tz")
+
+
+# ---------------------------------------------------------------------------------------------
+# pure maths
+# ---------------------------------------------------------------------------------------------
+
+def skew(q: np.ndarray) -> np.ndarray:
+    """[q]x for q of shape (..., 3): shape (..., 3, 3)."""
+    q = np.asarray(q, dtype=float)
+    z = np.zeros(q.shape[:-1])
+    x, y, w = q[..., 0], q[..., 1], q[..., 2]
+    return np.stack([np.stack([z, -w, y], -1),
+                     np.stack([w, z, -x], -1),
+                     np.stack([-y, x, z], -1)], -2)
+
+
+def pixel_point_covariance(matrix, covariance, spacing, spacing_std, u, v) -> np.ndarray:
+    """Covariance (..., 3, 3) of p = T [s_u u, s_v v, 0] in T's parent frame, first order.
+
+    ``matrix`` is T (4x4, parent <- image), ``covariance`` the 6x6 of delta in T = T_est Exp(delta)
+    (GTSAM order [rot rad; trans length unit]); ``spacing`` (s_u, s_v) and ``spacing_std`` are
+    taken independent of the pose. dp/ddelta = [-R [q]x, R], dp/ds_u = R e_x u, dp/ds_v = R e_y v.
+    """
+    T = np.asarray(matrix, dtype=float)
+    C = np.asarray(covariance, dtype=float)
+    R = T[:3, :3]
+    su, sv = (float(s) for s in spacing)
+    ssu, ssv = (float(s) for s in spacing_std)
+    u, v = np.broadcast_arrays(np.asarray(u, dtype=float), np.asarray(v, dtype=float))
+    q = np.stack([su * u, sv * v, np.zeros_like(u)], -1)
+    J = np.concatenate([-R @ skew(q), np.broadcast_to(R, q.shape[:-1] + (3, 3))], -1)
+    cov = J @ C @ np.swapaxes(J, -1, -2)
+    ex, ey = R[:, 0], R[:, 1]
+    cov = cov + (ssu * u)[..., None, None] ** 2 * np.outer(ex, ex) \
+        + (ssv * v)[..., None, None] ** 2 * np.outer(ey, ey)
+    return cov
+
+
+def pixel_error_sigma(matrix, covariance, spacing, spacing_std, u, v) -> np.ndarray:
+    """1-sigma 3-D position error sqrt(trace(cov)) of pixel (u, v) mapped into T's parent frame."""
+    cov = pixel_point_covariance(matrix, covariance, spacing, spacing_std, u, v)
+    return np.sqrt(np.trace(cov, axis1=-2, axis2=-1))
+
+
+def correlation(covariance) -> np.ndarray:
+    C = np.asarray(covariance, dtype=float)
+    sd = np.sqrt(np.clip(np.diag(C), 0.0, None))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        r = C / np.outer(sd, sd)
+    return np.where(np.isfinite(r), r, 0.0)
+
+
+def probe_calibrations(doc: dict) -> list[tuple[str, str]]:
+    """(transform name, pixel_spacing name) for each transform whose child is a spacing's frame."""
+    out = []
+    for sname, s in (doc.get("pixel_spacing") or {}).items():
+        for tname, t in (doc.get("transforms") or {}).items():
+            if s.get("frame") is not None and t.get("child") == s.get("frame"):
+                out.append((tname, sname))
+    return out
+
+
+def image_size_of(spacing_entry: dict) -> tuple[tuple[int, int], bool]:
+    """((width, height), given) -- the result's image_size, else DEFAULT_IMAGE_SIZE."""
+    size = spacing_entry.get("image_size")
+    if size is not None and len(size) == 2:
+        return (int(size[0]), int(size[1])), True
+    return DEFAULT_IMAGE_SIZE, False
+
+
+# ---------------------------------------------------------------------------------------------
+# formatting
+# ---------------------------------------------------------------------------------------------
+
+def fmt_std(x: float) -> str:
+    return f"{float(x):.3g}"
+
+
+def fmt_est(x: float, std: float | None = None) -> str:
+    """The estimate to one digit below the sigma's second significant digit."""
+    x = float(x)
+    if std is None or not np.isfinite(std) or std <= 0:
+        return f"{x:.6g}"
+    dec = max(0, min(12, 2 - int(math.floor(math.log10(std)))))
+    return f"{x:.{dec}f}"
+
+
+def _esc(s) -> str:
+    return html.escape(str(s))
+
+
+def _slug(s: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", s)
+
+
+# ---------------------------------------------------------------------------------------------
+# the table of unknowns
+# ---------------------------------------------------------------------------------------------
+
+def unknown_rows(doc: dict) -> list[dict]:
+    """One row per estimated scalar: unknown, param, estimate, std, unit, lo, hi, note."""
+    unit = doc.get("length_unit", "mm")
+    rows: list[dict] = []
+
+    def add(unknown, param, est, std, u, note="", lohi=True):
+        std = float(std)
+        row = {"unknown": unknown, "param": param, "estimate": None if est is None else float(est),
+               "std": std, "unit": u, "note": note}
+        if est is None:
+            row["lo"], row["hi"] = -Z95 * std, Z95 * std
+        else:
+            row["lo"], row["hi"] = float(est) - Z95 * std, float(est) + Z95 * std
+        rows.append(row)
+
+    for name, t in (doc.get("transforms") or {}).items():
+        for k, ax in enumerate("xyz"):
+            add(name, f"t{ax}", t["translation"][k], t["std_translation"][k], unit,
+                "parent axes")
+        for k, ax in enumerate("xyz"):
+            add(name, f"r{ax}", None, t["std_rotation_deg"][k], "deg",
+                f"rotation error about the child's {ax} axis")
+    for name, s in (doc.get("pixel_spacing") or {}).items():
+        for k, ax in enumerate("uv"):
+            add(f"pixel_spacing/{name}", f"s_{ax}", s["value"][k], s["std"][k], f"{unit}/px")
+    for name, e in (doc.get("intrinsics") or {}).items():
+        for p in ("fx", "fy", "cx", "cy"):
+            add(f"intrinsics/{name}", p, e[p], e["std"][p], "px")
+        dist_names = ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6")
+        for k, (val, sd) in enumerate(zip(e.get("dist") or [], (e["std"].get("dist") or []))):
+            add(f"intrinsics/{name}", dist_names[k] if k < len(dist_names) else f"d{k}", val, sd,
+                "")
+    for name, p in (doc.get("points") or {}).items():
+        for k, ax in enumerate("xyz"):
+            add(f"points/{name}", ax, p["value"][k], p["std"][k], unit)
+    for name, e in (doc.get("time_offsets") or {}).items():
+        add(f"time_offsets/{name}", "dt", e["value"], e["std"], "s")
+    return rows
+
+
+def _rotation_text(t: dict) -> str:
+    w, x, y, z = (float(a) for a in t["quaternion_wxyz"])
+    n = math.sqrt(x * x + y * y + z * z)
+    ang = math.degrees(2 * math.atan2(n, abs(w)))
+    axis = [a / n * (1 if w >= 0 else -1) for a in (x, y, z)] if n > 0 else [0.0, 0.0, 1.0]
+    return f"{ang:.4f} deg about [{axis[0]:.4f}, {axis[1]:.4f}, {axis[2]:.4f}]"
+
+
+# ---------------------------------------------------------------------------------------------
+# figures
+# ---------------------------------------------------------------------------------------------
+
+def _plt():
+    import matplotlib
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def _png(fig) -> bytes:
+    plt = _plt()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100, bbox_inches="tight")
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def fig_correlation(name: str, covariance) -> bytes:
+    plt = _plt()
+    r = correlation(covariance)
+    fig, ax = plt.subplots(figsize=(4.2, 3.6))
+    im = ax.imshow(r, cmap="RdBu_r", vmin=-1, vmax=1)
+    ax.set_xticks(range(6), PARAM_LABELS)
+    ax.set_yticks(range(6), PARAM_LABELS)
+    for i in range(6):
+        for j in range(6):
+            ax.text(j, i, f"{r[i, j]:.2f}", ha="center", va="center", fontsize=7,
+                    color="white" if abs(r[i, j]) > 0.6 else "black")
+    fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04)
+    ax.set_title(f"{name}: correlation", fontsize=9)
+    return _png(fig)
+
+
+def pixel_error_grid(t: dict, s: dict, size, n=(64, 48)):
+    w, h = size
+    u = np.linspace(0, w, n[0])
+    v = np.linspace(0, h, n[1])
+    U, V = np.meshgrid(u, v)
+    sig = pixel_error_sigma(t["matrix"], t["covariance"], s["value"], s["std"], U, V)
+    return u, v, sig
+
+
+def annotated_points(size) -> dict:
+    w, h = size
+    return {"top-left (0, 0)": (0.0, 0.0), f"top-right ({w}, 0)": (float(w), 0.0),
+            f"bottom-left (0, {h})": (0.0, float(h)),
+            f"bottom-right ({w}, {h})": (float(w), float(h)),
+            f"centre ({w / 2:g}, {h / 2:g})": (w / 2, h / 2)}
+
+
+def fig_pixel_error(tname: str, t: dict, s: dict, size, given: bool, unit: str) -> bytes:
+    plt = _plt()
+    u, v, sig = pixel_error_grid(t, s, size)
+    w, h = size
+    fig, ax = plt.subplots(figsize=(6.4, min(9.0, max(2.5, 6.4 * h / max(w, 1) + 0.6))))
+    im = ax.imshow(sig, extent=(0, w, h, 0), origin="upper", cmap="viridis", aspect="equal")
+    cs = ax.contour(u, v, sig, colors="white", linewidths=0.6)
+    ax.clabel(cs, fontsize=7, fmt="%.3g")
+    for label, (pu, pv) in annotated_points(size).items():
+        val = float(pixel_error_sigma(t["matrix"], t["covariance"], s["value"], s["std"], pu, pv))
+        ax.plot(pu, pv, "o", color="red", ms=4, clip_on=False)
+        ha = "left" if pu < w / 2 else ("right" if pu > w / 2 else "center")
+        va = "top" if pv < h / 2 else ("bottom" if pv > h / 2 else "bottom")
+        ax.annotate(f"{val:.3g} {unit}", (pu, pv), fontsize=8, color="red", ha=ha, va=va,
+                    xytext=(4 if ha == "left" else -4 if ha == "right" else 0,
+                            -4 if va == "top" else 4), textcoords="offset points",
+                    bbox={"boxstyle": "round,pad=0.15", "fc": "white", "alpha": 0.8, "lw": 0})
+    ax.set_xlabel("u (px)")
+    ax.set_ylabel("v (px)")
+    src = "image_size from the result" if given else "image_size not in the result: 640x480 assumed"
+    ax.set_title(f"{tname}: 1-sigma error of a pixel in '{t.get('parent')}' ({unit})\n"
+                 f"{w}x{h} px, {src}", fontsize=9)
+    fig.colorbar(im, ax=ax, label=f"sqrt(trace cov) ({unit})", fraction=0.046, pad=0.04)
+    return _png(fig)
+
+
+def fig_whitened(residuals: dict) -> bytes:
+    plt = _plt()
+    names = list(residuals)
+    vals = [float(residuals[n].get("rms_whitened", float("nan"))) for n in names]
+    fig, ax = plt.subplots(figsize=(max(4.0, 0.9 * len(names) + 2), 3.0))
+    colors = ["tab:red" if (np.isfinite(x) and x > 1.5) else "tab:blue" for x in vals]
+    ax.bar(range(len(names)), vals, color=colors)
+    ax.axhline(1.0, color="k", ls="--", lw=0.8, label="expected 1")
+    ax.set_xticks(range(len(names)), names, rotation=20, ha="right", fontsize=8)
+    ax.set_ylabel("whitened RMS")
+    ax.set_title("whitened RMS per observation", fontsize=9)
+    ax.legend(fontsize=7)
+    return _png(fig)
+
+
+def fig_outliers(outliers: list) -> bytes:
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6.4, 3.2))
+    by: dict = {}
+    for o in outliers:
+        by.setdefault(o.get("observation", "?"), []).append((float(o.get("t", np.nan)),
+                                                             float(o.get("z", np.nan))))
+    for name, pts in by.items():
+        a = np.array(pts)
+        ax.plot(a[:, 0], a[:, 1], ".", ms=4, label=f"{name} ({len(pts)})")
+    zs = np.array([float(o.get("z", np.nan)) for o in outliers])
+    zs = zs[np.isfinite(zs)]
+    if zs.size and np.all(zs > 0) and zs.max() / zs.min() > 30:
+        ax.set_yscale("log")
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("z (whitened residual)")
+    ax.set_title("outliers: z over time", fontsize=9)
+    ax.legend(fontsize=7)
+    return _png(fig)
+
+
+# ---------------------------------------------------------------------------------------------
+# writing
+# ---------------------------------------------------------------------------------------------
+
+def _write_atomic(path: Path, data: bytes) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+_CSS = """
+body{font-family:system-ui,-apple-system,Segoe UI,Helvetica,Arial,sans-serif;margin:12px 18px;
+color:#222;font-size:14px}
+h1{font-size:20px;margin:4px 0 8px}
+h2{font-size:16px;margin:18px 0 6px;border-bottom:1px solid #ccc}
+table{border-collapse:collapse;margin:4px 0} td,th{border:1px solid #ccc;padding:2px 6px;
+text-align:right;font-variant-numeric:tabular-nums} th{background:#f1f1f1}
+td.l,th.l{text-align:left}
+#probe-summary{background:#eef6ff;border:2px solid #3b7dd8;padding:6px 10px;margin:6px 0;
+display:inline-block}
+#probe-summary td.big{font-size:16px;font-weight:bold}
+#warnings{background:#fff3cd;border:2px solid #d39e00;padding:6px 10px;margin:6px 0;
+max-height:140px;overflow:auto}
+#warnings.none{background:#e9f7ef;border-color:#2e8b57}
+.scroll{max-height:320px;overflow:auto;display:inline-block}
+.fig{display:inline-block;margin:4px;vertical-align:top} .muted{color:#666;font-size:12px}
+"""
+
+
+def write_report(result_dir) -> tuple[Path, Path]:
+    """Write ``report.html`` and ``report.md`` of ``result_dir/result.yaml``; return the paths."""
+    result_dir = Path(result_dir)
+    doc = yaml.safe_load((result_dir / "result.yaml").read_text())
+    if not isinstance(doc, dict):
+        raise ValueError(f"{result_dir / 'result.yaml'}: not a factorcal result")
+    unit = doc.get("length_unit", "mm")
+    transforms = doc.get("transforms") or {}
+    spacings = doc.get("pixel_spacing") or {}
+    residuals = doc.get("residuals") or {}
+    outliers = doc.get("outliers") or []
+    warnings = doc.get("warnings") or []
+    fit = doc.get("fit") or {}
+    rows = unknown_rows(doc)
+
+    figures: list[tuple[str, str, bytes]] = []  # (file name, caption, png)
+
+    h: list[str] = []
+    m: list[str] = []
+    title = f"factorcal report: {result_dir.resolve().name}"
+    h.append(f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{_esc(title)}</title>"
+             f"<style>{_CSS}</style></head><body>")
+    h.append(f"<h1>{_esc(title)}</h1>")
+    m.append(f"# {title}\n")
+    fmt_line = (f"format {doc.get('format', '?')}, length unit {unit}; "
+                f"1 sigma and 95 % bounds (+-{Z95} sigma)")
+
+    # --- probe calibration summary (top) ---------------------------------------------------
+    probes = probe_calibrations(doc)
+    probe_info = []
+    for tname, sname in probes:
+        t, s = transforms[tname], spacings[sname]
+        size, given = image_size_of(s)
+        pts = {k: float(pixel_error_sigma(t["matrix"], t["covariance"], s["value"], s["std"],
+                                          pu, pv))
+               for k, (pu, pv) in annotated_points(size).items()}
+        _, _, grid = pixel_error_grid(t, s, size)
+        probe_info.append((tname, sname, size, given, pts, float(np.max(grid))))
+    if probe_info:
+        h.append("<div id='probe-summary'><b>Ultrasound probe calibration</b>"
+                 "<table><tr><th class='l'>transform</th><th>1&sigma; translation "
+                 f"x, y, z ({_esc(unit)}, parent axes)</th><th>1&sigma; rotation x, y, z "
+                 "(deg, child axes)</th><th>pixel error 1&sigma; centre / max "
+                 f"({_esc(unit)})</th></tr>")
+        m.append("## Ultrasound probe calibration\n")
+        m.append(f"| transform | 1 sigma translation x, y, z ({unit}, parent axes) | "
+                 f"1 sigma rotation x, y, z (deg, child axes) | pixel error 1 sigma centre / max "
+                 f"({unit}) |\n|---|---|---|---|")
+        for tname, sname, size, given, pts, mx in probe_info:
+            t = transforms[tname]
+            st = t["std_translation"]
+            sr = t["std_rotation_deg"]
+            centre = [v for k, v in pts.items() if k.startswith("centre")][0]
+            cells_t = " ".join(f"<span class='probe-std-t' data-value='{float(x)!r}'>"
+                               f"{fmt_std(x)}</span>" for x in st)
+            cells_r = " ".join(f"<span class='probe-std-r' data-value='{float(x)!r}'>"
+                               f"{fmt_std(x)}</span>" for x in sr)
+            h.append(f"<tr data-transform='{_esc(tname)}'><td class='l'>{_esc(tname)} "
+                     f"<span class='muted'>({_esc(t.get('parent'))} &larr; "
+                     f"{_esc(t.get('child'))})</span></td>"
+                     f"<td class='big'>{cells_t}</td><td class='big'>{cells_r}</td>"
+                     f"<td class='big'>{centre:.3g} / {mx:.3g}</td></tr>")
+            m.append(f"| {tname} | {', '.join(fmt_std(x) for x in st)} | "
+                     f"{', '.join(fmt_std(x) for x in sr)} | {centre:.3g} / {mx:.3g} |")
+        h.append("</table></div>")
+        m.append("")
+
+    # --- warnings (prominent) ---------------------------------------------------------------
+    if warnings:
+        h.append(f"<div id='warnings'><b>&#9888; {len(warnings)} warning(s)</b><ul>")
+        h.extend(f"<li>{_esc(w)}</li>" for w in warnings)
+        h.append("</ul></div>")
+        m.append(f"## Warnings ({len(warnings)})\n")
+        m.extend(f"> **WARNING:** {w}\n>" for w in warnings)
+        m.append("")
+    else:
+        h.append("<div id='warnings' class='none'>No warnings.</div>")
+        m.append("**No warnings.**\n")
+
+    chi2, dof = fit.get("chi2"), fit.get("dof")
+    fit_text = ""
+    if chi2 is not None and dof:
+        fit_text = (f"chi2 = {float(chi2):.6g}, dof = {int(dof)}, chi2/dof = "
+                    f"{float(chi2) / int(dof):.4f}, robust kernel {fit.get('robust_kernel', '?')}")
+        if "iterations" in fit:
+            fit_text += f", {fit['iterations']} iterations"
+    h.append(f"<div id='fit'><b>Fit:</b> <span id='chi2dof'>{_esc(fit_text)}</span> "
+             f"<span class='muted'>{_esc(fmt_line)}</span></div>")
+    m.append(f"**Fit:** {fit_text}  \n{fmt_line}\n")
+
+    # --- table of unknowns ------------------------------------------------------------------
+    h.append("<h2>Unknowns</h2><table id='unknowns'><tr><th class='l'>unknown</th>"
+             "<th class='l'>parameter</th><th>estimate</th><th>&plusmn; 1&sigma;</th>"
+             "<th class='l'>unit</th><th>95 % low</th><th>95 % high</th>"
+             "<th class='l'>note</th></tr>")
+    m.append("## Unknowns\n")
+    m.append("| unknown | parameter | estimate | +- 1 sigma | unit | 95 % low | 95 % high | note |")
+    m.append("|---|---|---|---|---|---|---|---|")
+    last = None
+    for r in rows:
+        est = "0 (error)" if r["estimate"] is None else fmt_est(r["estimate"], r["std"])
+        lo = fmt_est(r["lo"], r["std"])
+        hi = fmt_est(r["hi"], r["std"])
+        ev = "" if r["estimate"] is None else f" data-value='{r['estimate']!r}'"
+        name_cell = _esc(r["unknown"]) if r["unknown"] != last else ""
+        if r["unknown"] != last and r["unknown"] in transforms:
+            rot = _esc(_rotation_text(transforms[r["unknown"]]))
+            name_cell += f"<br><span class='muted'>rotation {rot}</span>"
+        h.append(f"<tr data-unknown='{_esc(r['unknown'])}' data-param='{_esc(r['param'])}'>"
+                 f"<td class='l'>{name_cell}</td><td class='l'>{_esc(r['param'])}</td>"
+                 f"<td class='est'{ev}>{est}</td>"
+                 f"<td class='std' data-value='{r['std']!r}'>{fmt_std(r['std'])}</td>"
+                 f"<td class='l'>{_esc(r['unit'])}</td><td class='lo' data-value='{r['lo']!r}'>"
+                 f"{lo}</td><td class='hi' data-value='{r['hi']!r}'>{hi}</td>"
+                 f"<td class='l muted'>{_esc(r['note'])}</td></tr>")
+        m.append(f"| {r['unknown'] if r['unknown'] != last else ''} | {r['param']} | {est} | "
+                 f"{fmt_std(r['std'])} | {r['unit']} | {lo} | {hi} | {r['note']} |")
+        last = r["unknown"]
+    h.append("</table>")
+    if transforms:
+        h.append("<p class='muted'>Translations: 1&sigma; in the parent's axes "
+                 "(std_translation). Rotations: 1&sigma; of the rotation error about the child "
+                 "frame's own axes (std_rotation_deg); the 95 % bounds are &plusmn;1.96&sigma; "
+                 "about the estimate.</p>")
+        m.append("\nTranslations: 1 sigma in the parent's axes. Rotations: 1 sigma of the rotation "
+                 "error about the child frame's axes; 95 % bounds are +-1.96 sigma.\n")
+        m.append("| transform | rotation (axis-angle) |\n|---|---|")
+        m.extend(f"| {n} | {_rotation_text(t)} |" for n, t in transforms.items())
+        m.append("")
+
+    def add_fig(fname: str, caption: str, png: bytes):
+        figures.append((fname, caption, png))
+        b64 = base64.b64encode(png).decode("ascii")
+        h.append(f"<div class='fig'><img alt='{_esc(caption)}' src='data:image/png;base64,{b64}'>"
+                 f"<br><span class='muted'>{_esc(caption)}</span></div>")
+        m.append(f"![{caption}]({fname})\n")
+
+    # --- pixel error maps -------------------------------------------------------------------
+    if probe_info:
+        h.append("<h2>Predicted pixel error of the probe calibration</h2>")
+        m.append("## Predicted pixel error of the probe calibration\n")
+        note = ("First-order propagation of the pose covariance (dp/d&delta; = [-R [q]x, R], "
+                "q = [s_u u, s_v v, 0]) plus the pixel spacing std, taken independent of the "
+                "pose; the value is sqrt(trace) of the 3-D covariance of the mapped point.")
+        h.append(f"<p class='muted'>{note}</p>")
+        m.append(note.replace("&delta;", "delta") + "\n")
+        for tname, sname, size, given, pts, mx in probe_info:
+            t, s = transforms[tname], spacings[sname]
+            src = ("image_size from the result" if given
+                   else "image_size not in the result: 640x480 px assumed")
+            h.append(f"<p>{_esc(tname)} with pixel_spacing/{_esc(sname)}: {size[0]}x{size[1]} "
+                     f"px ({_esc(src)}).</p><table class='pixel-error' "
+                     f"data-transform='{_esc(tname)}'><tr><th class='l'>pixel</th>"
+                     f"<th>1&sigma; ({_esc(unit)})</th></tr>")
+            m.append(f"{tname} with pixel_spacing/{sname}: {size[0]}x{size[1]} px ({src}).\n")
+            m.append(f"| pixel | 1 sigma ({unit}) |\n|---|---|")
+            for k, val in pts.items():
+                h.append(f"<tr><td class='l'>{_esc(k)}</td><td data-value='{val!r}'>"
+                         f"{val:.4g}</td></tr>")
+                m.append(f"| {k} | {val:.4g} |")
+            h.append("</table>")
+            m.append("")
+            add_fig(f"report_pixel_error_{_slug(tname)}.png",
+                    f"{tname}: 1-sigma pixel error map",
+                    fig_pixel_error(tname, t, s, size, given, unit))
+
+    # --- correlations -----------------------------------------------------------------------
+    if transforms:
+        h.append("<h2>Correlation of each transform's parameters</h2>")
+        m.append("## Correlation of each transform's parameters\n")
+        for name, t in transforms.items():
+            if "covariance" in t:
+                add_fig(f"report_corr_{_slug(name)}.png",
+                        f"{name}: correlation (rx ry rz tx ty tz)",
+                        fig_correlation(name, t["covariance"]))
+
+    # --- residuals --------------------------------------------------------------------------
+    h.append("<h2>Residuals</h2>")
+    m.append("## Residuals\n")
+    h.append(f"<p>{_esc(fit_text)}</p>")
+    h.append("<table id='residuals'><tr><th class='l'>observation</th><th class='l'>kind</th>"
+             "<th class='l'>source</th><th>count</th><th>rms</th><th class='l'>unit</th>"
+             "<th>whitened rms</th><th>down-weighted</th><th>outliers</th></tr>")
+    m.append("| observation | kind | source | count | rms | unit | whitened rms | down-weighted | "
+             "outliers |\n|---|---|---|---|---|---|---|---|---|")
+    for name, e in residuals.items():
+        rms = f"{float(e['rms']):.4g}" if "rms" in e else "-"
+        if "rms_rotation_deg" in e:
+            rms += f" / {float(e['rms_rotation_deg']):.4g} deg"
+        wr = f"{float(e['rms_whitened']):.4g}" if "rms_whitened" in e else "-"
+        cells = [name, e.get("kind", ""), e.get("source", ""), e.get("count", ""), rms,
+                 e.get("unit", ""), wr, e.get("downweighted", ""), e.get("outliers", "")]
+        h.append(f"<tr data-observation='{_esc(name)}'>" + "".join(
+            f"<td{' class=l' if i in (0, 1, 2, 5) else ''}>{_esc(c)}</td>"
+            for i, c in enumerate(cells)) + "</tr>")
+        m.append("| " + " | ".join(str(c) for c in cells) + " |")
+    h.append("</table>")
+    m.append("")
+    if residuals:
+        add_fig("report_whitened_rms.png", "whitened RMS per observation (1 expected)",
+                fig_whitened(residuals))
+
+    # --- outliers ---------------------------------------------------------------------------
+    h.append(f"<h2>Outliers ({len(outliers)})</h2>")
+    m.append(f"## Outliers ({len(outliers)})\n")
+    if outliers:
+        add_fig("report_outliers.png", "outlier z over time", fig_outliers(outliers))
+        h.append("<div class='scroll'><table id='outliers'><tr><th class='l'>observation</th>"
+                 "<th class='l'>file</th><th>line</th><th>t (s)</th><th>z</th><th>weight</th>"
+                 "</tr>")
+        m.append("| observation | file | line | t (s) | z | weight |\n|---|---|---|---|---|---|")
+        for o in outliers:
+            cells = [o.get("observation", ""), o.get("file", ""), o.get("line", "-"),
+                     f"{float(o.get('t', np.nan)):.6g}", f"{float(o.get('z', np.nan)):.4g}",
+                     f"{float(o.get('weight', np.nan)):.3g}"]
+            h.append("<tr>" + "".join(f"<td{' class=l' if i < 2 else ''}>{_esc(c)}</td>"
+                                      for i, c in enumerate(cells)) + "</tr>")
+            m.append("| " + " | ".join(str(c) for c in cells) + " |")
+        h.append("</table></div>")
+        m.append("")
+    else:
+        h.append("<p>None.</p>")
+        m.append("None.\n")
+
+    h.append("</body></html>")
+
+    for fname, _, png in figures:
+        _write_atomic(result_dir / fname, png)
+    html_path = result_dir / "report.html"
+    md_path = result_dir / "report.md"
+    _write_atomic(html_path, "\n".join(h).encode("utf-8"))
+    _write_atomic(md_path, ("\n".join(m) + "\n").encode("utf-8"))
+    return html_path, md_path

@@ -1,0 +1,353 @@
+"""The HTML/Markdown report: self-contained, its numbers are the result's, its pixel-error map
+agrees with a Monte Carlo of the pose covariance, and it works from result.yaml alone."""
+
+from __future__ import annotations
+
+import base64
+import io
+import math
+import re
+import os
+import subprocess
+from html.parser import HTMLParser
+
+import cv2
+import gtsam
+import numpy as np
+import pytest
+import yaml
+
+from factorcal.datasets.rigs import simulate
+from factorcal.report_html import (
+    DEFAULT_IMAGE_SIZE, Z95, annotated_points, correlation, fmt_std, pixel_error_sigma,
+    pixel_point_covariance, probe_calibrations, write_report,
+)
+from factorcal.result import write_result
+from factorcal.solve import calibrate
+
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+CASES = {  # name: (rig, outlier fraction)
+    "robotic_us": ("robotic_us", 0.0),
+    "dual_robot": ("dual_robot", 0.0),
+    "outliers": ("robotic_us", 0.2),
+    "handeye": ("handeye", 0.0),  # has warnings (weak distortion terms)
+}
+
+
+class _Page(HTMLParser):
+    """Images, elements with data-value, the position of ids and every src/href attribute."""
+
+    def __init__(self):
+        super().__init__()
+        self.imgs: list[str] = []
+        self.links: list[tuple[str, str, str]] = []
+        self.id_pos: dict[str, int] = {}
+        self.first_img_pos: int | None = None
+        self.stack: list[dict] = []      # open td/span elements
+        self.rows: list[dict] = []       # unknowns table rows
+        self.row: dict | None = None
+        self.in_table: str | None = None
+        self.probe: list[dict] = []      # probe-summary spans
+        self.pixel_error: list[dict] = []
+        self.residual_rows: list[list[str]] = []
+        self.outlier_rows = 0
+        self.text_by_id: dict[str, str] = {}
+        self._id_text: list[str] = []
+        self._cells: list[str] | None = None
+        self.pos = 0
+
+    def handle_starttag(self, tag, attrs):
+        a = dict(attrs)
+        self.pos += 1
+        for k in ("src", "href"):
+            if k in a:
+                self.links.append((tag, k, a[k]))
+        if tag in ("script", "link", "iframe", "object", "embed"):
+            self.links.append((tag, "tag", ""))
+        if "id" in a:
+            self.id_pos[a["id"]] = self.pos
+            self._id_text = [a["id"], ""]
+        if tag == "img":
+            self.imgs.append(a.get("src", ""))
+            if self.first_img_pos is None:
+                self.first_img_pos = self.pos
+        if tag == "table":
+            self.in_table = a.get("id") or a.get("class")
+        if tag == "tr" and self.in_table == "unknowns":
+            self.row = {"unknown": a.get("data-unknown"), "param": a.get("data-param")}
+        if tag == "tr" and self.in_table in ("residuals",):
+            self._cells = []
+        if tag == "tr" and self.in_table == "outliers":
+            self.outlier_rows += 1
+        if tag in ("td", "span") and self.row is not None and a.get("class") in (
+                "est", "std", "lo", "hi"):
+            self.stack.append({"key": a["class"], "value": a.get("data-value"), "text": ""})
+        elif tag == "span" and a.get("class") in ("probe-std-t", "probe-std-r"):
+            self.stack.append({"key": a["class"], "value": a.get("data-value"), "text": ""})
+        elif tag == "td" and self.in_table == "pixel-error" and "data-value" in a:
+            self.stack.append({"key": "pixel", "value": a["data-value"], "text": ""})
+        elif tag == "td" and self._cells is not None:
+            self.stack.append({"key": "cell", "text": ""})
+
+    def handle_endtag(self, tag):
+        if tag in ("td", "span") and self.stack:
+            el = self.stack.pop()
+            if el["key"] in ("est", "std", "lo", "hi"):
+                self.row[el["key"]] = el
+            elif el["key"].startswith("probe"):
+                self.probe.append(el)
+            elif el["key"] == "pixel":
+                self.pixel_error.append(el)
+            elif el["key"] == "cell":
+                self._cells.append(el["text"])
+        if tag == "tr":
+            if self.row is not None and "std" in self.row:
+                self.rows.append(self.row)
+            self.row = None
+            if self._cells:
+                self.residual_rows.append(self._cells)
+            self._cells = None
+        if tag == "table":
+            self.in_table = None
+
+    def handle_data(self, data):
+        if self.stack:
+            self.stack[-1]["text"] += data
+        if self._id_text:
+            self.text_by_id[self._id_text[0]] = self.text_by_id.get(self._id_text[0], "") + data
+
+
+@pytest.fixture(scope="module")
+def reports(tmp_path_factory):
+    out = {}
+    for name, (rig, frac) in CASES.items():
+        base = tmp_path_factory.mktemp(name)
+        d = simulate(rig, base / "data", seed=0, outliers=frac)
+        res = base / "out"
+        write_result(calibrate(d), res)
+        html_path, md_path = write_report(res)
+        page = _Page()
+        page.feed(html_path.read_text())
+        doc = yaml.safe_load((res / "result.yaml").read_text())
+        out[name] = {"dir": res, "html": html_path, "md": md_path, "page": page, "doc": doc}
+    return out
+
+
+def test_paths_and_no_temporary_files(reports):
+    for r in reports.values():
+        assert r["html"] == r["dir"] / "report.html" and r["html"].is_file()
+        assert r["md"] == r["dir"] / "report.md" and r["md"].is_file()
+        assert not [p for p in r["dir"].iterdir() if p.name.endswith(".tmp")]
+
+
+def test_every_image_is_an_embedded_png_and_nothing_is_external(reports):
+    for name, r in reports.items():
+        page = r["page"]
+        # one correlation map per transform, the whitened-RMS bars, a pixel map per probe
+        n_expected = len(r["doc"]["transforms"]) + 1 + len(probe_calibrations(r["doc"])) \
+            + (1 if r["doc"]["outliers"] else 0)
+        assert len(page.imgs) == n_expected, name
+        for src in page.imgs:
+            prefix = "data:image/png;base64,"
+            assert src.startswith(prefix)
+            png = base64.b64decode(src[len(prefix):], validate=True)
+            assert png[:8] == PNG_SIGNATURE
+            img = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
+            assert img is not None and img.shape[0] > 100 and img.shape[1] > 100
+            assert img.std() > 5  # not a blank canvas
+        for tag, attr, value in page.links:
+            assert tag == "img" and value.startswith("data:"), (name, tag, attr, value)
+
+
+def _close(text: str, value: float, rel=1e-2):
+    return math.isclose(float(text), value, rel_tol=rel, abs_tol=1e-12)
+
+
+def test_top_table_equals_the_result(reports):
+    for name, r in reports.items():
+        doc, rows = r["doc"], {(x["unknown"], x["param"]): x for x in r["page"].rows}
+        for tname, t in doc["transforms"].items():
+            for k, ax in enumerate("xyz"):
+                row = rows[(tname, f"t{ax}")]
+                est, std = t["translation"][k], t["std_translation"][k]
+                assert float(row["est"]["value"]) == est and float(row["std"]["value"]) == std
+                assert _close(row["std"]["text"], std)
+                # the estimate is shown to a hundredth of its sigma
+                assert abs(float(row["est"]["text"]) - est) <= 0.01 * std
+                assert math.isclose(float(row["lo"]["value"]), est - Z95 * std)
+                assert math.isclose(float(row["hi"]["value"]), est + Z95 * std)
+                row = rows[(tname, f"r{ax}")]
+                sr = t["std_rotation_deg"][k]
+                assert float(row["std"]["value"]) == sr and _close(row["std"]["text"], sr)
+                assert math.isclose(float(row["hi"]["value"]), Z95 * sr)
+        for sname, s in (doc.get("pixel_spacing") or {}).items():
+            for k, ax in enumerate("uv"):
+                row = rows[(f"pixel_spacing/{sname}", f"s_{ax}")]
+                assert float(row["est"]["value"]) == s["value"][k]
+                assert float(row["std"]["value"]) == s["std"][k]
+        for cname, c in (doc.get("intrinsics") or {}).items():
+            for p in ("fx", "fy", "cx", "cy"):
+                row = rows[(f"intrinsics/{cname}", p)]
+                assert float(row["est"]["value"]) == c[p]
+                assert float(row["std"]["value"]) == c["std"][p]
+
+
+def test_probe_sigma_is_at_the_top(reports):
+    for name in ("robotic_us", "outliers"):
+        r = reports[name]
+        page, doc = r["page"], r["doc"]
+        probes = probe_calibrations(doc)
+        assert [p[0] for p in probes] == ["T_probe_marker_image"]
+        t = doc["transforms"]["T_probe_marker_image"]
+        got_t = [float(e["value"]) for e in page.probe if e["key"] == "probe-std-t"]
+        got_r = [float(e["value"]) for e in page.probe if e["key"] == "probe-std-r"]
+        assert got_t == t["std_translation"] and got_r == t["std_rotation_deg"]
+        texts = [e["text"] for e in page.probe]
+        assert texts == [fmt_std(x) for x in t["std_translation"] + t["std_rotation_deg"]]
+        # first thing on the page: before the warnings, the table of unknowns and any figure
+        assert page.id_pos["probe-summary"] < page.id_pos["warnings"] < page.id_pos["unknowns"]
+        assert page.id_pos["probe-summary"] < page.first_img_pos
+    assert "probe-summary" not in reports["dual_robot"]["page"].id_pos
+
+
+def test_pixel_error_table_and_default_image_size(reports, tmp_path):
+    r = reports["robotic_us"]
+    doc = r["doc"]
+    t, s = doc["transforms"]["T_probe_marker_image"], doc["pixel_spacing"]["us"]
+    assert s["image_size"] == [640, 480]  # the rig's frame grabber size, from the dataset
+    expected = [pixel_error_sigma(t["matrix"], t["covariance"], s["value"], s["std"], u, v)
+                for u, v in annotated_points(DEFAULT_IMAGE_SIZE).values()]
+    got = [float(e["value"]) for e in r["page"].pixel_error]
+    assert np.allclose(got, expected, rtol=1e-12)
+    # at pixel (0, 0) the error is the translation's: |std_translation| (parent axes)
+    assert math.isclose(got[0], float(np.linalg.norm(t["std_translation"])), rel_tol=1e-6)
+    assert "640x480 px (image_size from the result)" in r["html"].read_text()
+    # the same result without an image size: the default is used and said so
+    bare = tmp_path / "bare"
+    bare.mkdir()
+    doc0 = yaml.safe_load((r["dir"] / "result.yaml").read_text())
+    del doc0["pixel_spacing"]["us"]["image_size"]
+    (bare / "result.yaml").write_text(yaml.safe_dump(doc0, sort_keys=False))
+    h0, _ = write_report(bare)
+    assert "640x480 px assumed" in h0.read_text()
+    # only result.yaml, copied elsewhere, with an image_size: used and said so
+    other = tmp_path / "elsewhere"
+    other.mkdir()
+    doc2 = yaml.safe_load((r["dir"] / "result.yaml").read_text())
+    doc2["pixel_spacing"]["us"]["image_size"] = [800, 600]
+    (other / "result.yaml").write_text(yaml.safe_dump(doc2, sort_keys=False))
+    h2, m2 = write_report(other)
+    text = h2.read_text()
+    assert "800x600 px (image_size from the result)" in text and "assumed" not in text
+    assert "centre (400, 300)" in text and "800x600" in m2.read_text()
+
+
+def _monte_carlo_sigma(T, C, spacing, spacing_std, uv, n=20000, seed=1):
+    rng = np.random.default_rng(seed)
+    L = np.linalg.cholesky(C + 1e-30 * np.eye(6))
+    pose = gtsam.Pose3(np.asarray(T, dtype=float))
+    deltas = rng.standard_normal((n, 6)) @ L.T
+    s = np.asarray(spacing) + rng.standard_normal((n, 2)) * np.asarray(spacing_std)
+    Ms = np.array([pose.compose(gtsam.Pose3.Expmap(d)).matrix() for d in deltas])
+    out = []
+    for u, v in uv:
+        q = np.stack([s[:, 0] * u, s[:, 1] * v, np.zeros(n)], -1)
+        p = np.einsum("nij,nj->ni", Ms[:, :3, :3], q) + Ms[:, :3, 3]
+        cov = np.cov(p.T)
+        out.append((math.sqrt(np.trace(cov)), cov))
+    return out
+
+
+@pytest.mark.parametrize("inflate", [1.0, 25.0])
+def test_pixel_error_propagation_matches_monte_carlo(reports, inflate):
+    doc = reports["robotic_us"]["doc"]
+    t, s = doc["transforms"]["T_probe_marker_image"], doc["pixel_spacing"]["us"]
+    C = np.asarray(t["covariance"]) * inflate
+    sstd = np.asarray(s["std"]) * (1.0 if inflate == 1.0 else 300.0)  # spacing term visible
+    uv = list(annotated_points(DEFAULT_IMAGE_SIZE).values()) + [(100.0, 400.0)]
+    mc = _monte_carlo_sigma(t["matrix"], C, s["value"], sstd, uv)
+    for (u, v), (sig_mc, cov_mc) in zip(uv, mc):
+        sig = float(pixel_error_sigma(t["matrix"], C, s["value"], sstd, u, v))
+        assert abs(sig / sig_mc - 1) < 0.05, (u, v, sig, sig_mc)
+        cov = pixel_point_covariance(t["matrix"], C, s["value"], sstd, u, v)
+        assert np.linalg.norm(cov - cov_mc) < 0.1 * np.linalg.norm(cov_mc)
+    # vectorised over a grid, same as point by point
+    U, V = np.meshgrid([0.0, 320.0, 640.0], [0.0, 480.0])
+    grid = pixel_error_sigma(t["matrix"], C, s["value"], sstd, U, V)
+    assert grid.shape == (2, 3)
+    assert math.isclose(grid[1, 2], float(pixel_error_sigma(t["matrix"], C, s["value"], sstd,
+                                                            640.0, 480.0)))
+
+
+def test_correlation_is_that_of_the_covariance(reports):
+    t = reports["dual_robot"]["doc"]["transforms"]["T_base1_base2"]
+    r = correlation(t["covariance"])
+    C = np.asarray(t["covariance"])
+    assert np.allclose(np.diag(r), 1.0)
+    assert math.isclose(r[0, 4], C[0, 4] / math.sqrt(C[0, 0] * C[4, 4]))
+    assert "rx ry rz tx ty tz" in reports["dual_robot"]["html"].read_text()
+
+
+def test_residuals_fit_and_outliers(reports):
+    for name, r in reports.items():
+        doc, page = r["doc"], r["page"]
+        rows = {c[0]: c for c in page.residual_rows}
+        assert set(rows) == set(doc["residuals"])
+        for obs, e in doc["residuals"].items():
+            c = rows[obs]
+            assert int(c[3]) == e["count"] and c[5] == e.get("unit", "")
+            assert _close(c[4].split(" ")[0], e["rms"], 1e-3)
+            assert _close(c[6], e["rms_whitened"], 1e-3)
+            assert int(c[7]) == e["downweighted"] and int(c[8]) == e["outliers"]
+        fit = doc["fit"]
+        assert f"chi2/dof = {fit['chi2'] / fit['dof']:.4f}" in page.text_by_id["chi2dof"]
+        assert page.outlier_rows == (len(doc["outliers"]) + 1 if doc["outliers"] else 0)
+    out = reports["outliers"]
+    assert out["doc"]["outliers"] and "report_outliers.png" in out["md"].read_text()
+    first = out["doc"]["outliers"][0]
+    md = out["md"].read_text()
+    assert f"| {first['observation']} | {first['file']} | {first['line']} |" in md
+
+
+def test_warnings_are_prominent(reports):
+    he = reports["handeye"]
+    warnings = he["doc"]["warnings"]
+    assert warnings
+    text = he["page"].text_by_id["warnings"]
+    for w in warnings:
+        assert w in text
+    assert he["page"].id_pos["warnings"] < he["page"].id_pos["unknowns"]
+    assert "## Warnings" in he["md"].read_text()
+    assert "No warnings." in reports["dual_robot"]["page"].text_by_id["warnings"]
+
+
+def test_markdown_has_the_same_numbers_and_its_figures(reports):
+    for r in reports.values():
+        md = r["md"].read_text()
+        for tname, t in r["doc"]["transforms"].items():
+            for x in t["std_translation"] + t["std_rotation_deg"]:
+                assert f"| {fmt_std(x)} |" in md
+
+        figs = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", md)
+        assert figs and len(figs) == len(r["page"].imgs)
+        for f in figs:
+            data = (r["dir"] / f).read_bytes()
+            assert data[:8] == PNG_SIGNATURE
+
+
+CHROMIUM = "/usr/bin/chromium"
+
+
+@pytest.mark.skipif(not os.path.exists(CHROMIUM), reason="no /usr/bin/chromium")
+def test_renders_headless(reports, tmp_path):
+    html = reports["robotic_us"]["html"]
+    shot = tmp_path / "shot.png"
+    subprocess.run([CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu",
+                    "--disable-background-networking", "--disable-component-update",
+                    "--disable-sync", "--no-first-run", f"--user-data-dir={tmp_path / 'ud'}",
+                    f"--screenshot={shot}", "--window-size=1280,900", html.resolve().as_uri()],
+                   capture_output=True, timeout=60)
+    assert shot.is_file()
+    img = cv2.imread(str(shot), cv2.IMREAD_GRAYSCALE)
+    assert img is not None and img.shape[:2] == (900, 1280)
+    assert img.std() > 5
