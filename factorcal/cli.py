@@ -59,6 +59,7 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--config", type=Path, help="PLUS config XML (default: the imported one)")
     t.add_argument("--sigma-px", type=float, default=1.0,
                    help="detection noise written with the observation (px, default 1)")
+    t.add_argument("--quiet", action="store_true", help="no progress bar")
 
     d = sub.add_parser("demo", help="calibrate the bundled default dataset")
     d.add_argument("--out", type=Path, default=Path("factorcal-demo"),
@@ -94,7 +95,8 @@ def main(argv=None) -> int:
         if args.command == "detect":
             from .detect_wires import write_observations
 
-            summary = write_observations(args.dataset, args.config, sigma_px=args.sigma_px)
+            summary = write_observations(args.dataset, args.config, sigma_px=args.sigma_px,
+                                         progress=not args.quiet)
             print(f"frames with all wires found: {summary['found']} of {summary['usable']} "
                   f"usable ({summary['ms_per_frame']:.1f} ms per frame)")
             for reason, count in summary.get("reasons", {}).items():
@@ -116,7 +118,7 @@ def _calibrate(dataset: Path, out: Path, quiet: bool, robust: str = "trim") -> i
     from .result import write_result
     from .solve import calibrate
 
-    solution = calibrate(dataset, robust=robust)
+    solution = calibrate(_with_observations(dataset, out, quiet), robust=robust)
     path = write_result(solution, out)
     html, _ = _report(out)
     if not quiet:
@@ -127,6 +129,38 @@ def _calibrate(dataset: Path, out: Path, quiet: bool, robust: str = "trim") -> i
         print(f"warning: {line}", file=sys.stderr)
     print(f"result: {path}")
     return 0
+
+
+def _with_observations(dataset: Path, out: Path, quiet: bool) -> Path:
+    """A dataset that still needs detection (raw PLUS images, no observations) is copied to
+    OUT/dataset and segmented there: one command from recording to result, the input left as
+    it is."""
+    import shutil
+    import tempfile
+
+    from .dataset import load_dataset
+
+    ds = load_dataset(dataset)
+    if ds.observations or ds.images is None or ds.images.suffix.lower() != ".mha":
+        return dataset
+    from .detect_wires import write_observations
+
+    out.mkdir(parents=True, exist_ok=True)
+    work = out / "dataset"
+    tmp = Path(tempfile.mkdtemp(prefix=".dataset.", dir=out))
+    try:
+        shutil.copytree(dataset, tmp, dirs_exist_ok=True)
+        summary = write_observations(tmp, progress=not quiet)
+        if work.exists():
+            shutil.rmtree(work)
+        tmp.rename(work)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    if not quiet:
+        print(f"detected: all wires in {summary['found']} of {summary['usable']} frames "
+              f"-> {work / summary['file']}")
+    return work
 
 
 def _report(result_dir: Path):

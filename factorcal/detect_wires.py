@@ -24,6 +24,9 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+
+from factorcal.errors import InputError
+from factorcal.errors import Shown as _Shown
 import yaml
 
 #: default parameters of :func:`detect_frame` (pixels unless said otherwise)
@@ -317,7 +320,7 @@ def _reason_key(reason: str) -> str:
 
 
 def detect_sequence(sequence, config=None, params: dict | None = None, *,
-                    n_patterns: int | None = None
+                    n_patterns: int | None = None, progress: bool = False
                     ) -> tuple[list[tuple[float, float, float, int]], dict]:
     """Detect the wires in every frame of a :class:`factorcal.plus.Sequence` (or a metafile path)
     whose image and tracker statuses are OK.
@@ -326,8 +329,10 @@ def detect_sequence(sequence, config=None, params: dict | None = None, *,
     patterns (else ``n_patterns``, default 3). Returns ``rows`` ``(t, u, v, wire)`` (t the
     frame timestamp, wire the index into the config's wires) and a summary: frames, usable,
     found, rejected, reasons (reason kind -> count), rejected_frames (index -> reason),
-    ms_per_frame.
+    ms_per_frame. ``progress`` shows a progress bar (tqdm, on stderr).
     """
+    from tqdm import tqdm
+
     from factorcal.plus import Config, Sequence, read_config, read_sequence
 
     seq = sequence if isinstance(sequence, Sequence) else read_sequence(sequence)
@@ -338,8 +343,9 @@ def detect_sequence(sequence, config=None, params: dict | None = None, *,
     if config is not None:
         flat = [w for pat in config.patterns for w in pat]
         if flat != list(range(3 * n_patterns)):
-            raise ValueError(f"config patterns {config.patterns} are not consecutive triples "
-                             f"0..{3 * n_patterns - 1}: wire ids would not map onto them")
+            raise InputError(str(getattr(config, "path", "config")), "PhantomDefinition",
+                             f"N patterns made of consecutive wire triples 0..{3 * n_patterns - 1}",
+                             _Shown(f"patterns {config.patterns}"))
     if seq.images is None:
         raise ValueError(f"{seq.path}: images not loaded")
     use = _usable(seq)
@@ -347,7 +353,8 @@ def detect_sequence(sequence, config=None, params: dict | None = None, *,
     reasons: Counter = Counter()
     rejected: dict[int, str] = {}
     t0 = time.perf_counter()
-    for k in np.flatnonzero(use):
+    for k in tqdm(np.flatnonzero(use), desc="detect", unit="frame", disable=not progress,
+                  leave=False):
         det = detect_frame(seq.images[k], n_patterns, params)
         if not det.ok:
             reasons[_reason_key(det.reason)] += 1
@@ -382,7 +389,7 @@ def _atomic_write(path: Path, text: str) -> None:
 
 def write_observations(dataset_dir: str | os.PathLike, config=None, params: dict | None = None, *,
                        sigma_px: float = 1.0, file: str = "us_wires.csv",
-                       sensor: str = "us", target: str = "wires") -> dict:
+                       sensor: str = "us", target: str = "wires", progress: bool = False) -> dict:
     """Segment the images of a dataset made by :func:`factorcal.plus.import_plus` and add the
     wire observations: writes ``us_wires.csv`` (``t,u,v,wire``; t exactly as the dataset's
     stream CSVs write the frame's timestamp) and adds ``{sensor: us, target: wires, file:
@@ -397,11 +404,13 @@ def write_observations(dataset_dir: str | os.PathLike, config=None, params: dict
     doc_path = ds / "dataset.yaml"
     doc = yaml.safe_load(doc_path.read_text())
     if not doc.get("images"):
-        raise ValueError(f"{doc_path}: no images: to segment")
+        raise InputError(str(doc_path), "images", "raw images to segment (a PLUS metafile)",
+                         _Shown("no images: key"))
     images = (ds / doc["images"]).resolve()
     wires = doc.get("targets", {}).get(target, {}).get("wires")
     if wires is None:
-        raise ValueError(f"{doc_path}: no wires target {target!r}")
+        raise InputError(str(doc_path), f"targets.{target}", "a wires target to label",
+                         _Shown("none"))
     if config is None and (ds / SUMMARY_FILE).is_file():
         rec = yaml.safe_load((ds / SUMMARY_FILE).read_text())
         if rec.get("config") and Path(rec["config"]).is_file():
@@ -409,10 +418,12 @@ def write_observations(dataset_dir: str | os.PathLike, config=None, params: dict
     n_patterns = None
     if config is None:
         if len(wires) % 3:
-            raise ValueError(f"{doc_path}: {len(wires)} wires are not whole N patterns")
+            raise InputError(str(doc_path), f"targets.{target}.wires",
+                             "whole N patterns (3 wires each)", _Shown(f"{len(wires)} wires"))
         n_patterns = len(wires) // 3
     seq = read_sequence(images)
-    rows, summary = detect_sequence(seq, config, params, n_patterns=n_patterns)
+    rows, summary = detect_sequence(seq, config, params, n_patterns=n_patterns,
+                                    progress=progress)
     # t exactly as the stream CSVs write it
     stream_files = [e["stream"] for e in doc.get("transforms", []) if "stream" in e]
     t_text: dict[float, str] = {}

@@ -17,6 +17,8 @@ from scipy.stats import chi2
 from factorcal.datasets.rigs import simulate
 
 EXIT_BAD_INPUT = 2
+#: PLUS's regression-test tolerance for Image->Probe on its own recordings (data README).
+PLUS_TOLERANCE_MM = 1.0
 #: No single run may land further from the truth than this tail of its own covariance.
 TAIL_PROBABILITY = 1e-6
 
@@ -162,3 +164,26 @@ def test_image_that_is_not_an_image_is_refused(tmp_path):
     assert proc.returncode == EXIT_BAD_INPUT
     [line] = proc.stderr.strip().splitlines()
     assert "images/0.000000.png" in line and "not a PNG image" in line
+
+
+@pytest.mark.skipif(not PLUS_DATA.is_dir(), reason="PLUS recordings not found under shared/data")
+def test_plus_recording_to_result_in_two_commands(tmp_path):
+    """import-plus, then calibrate segments the images itself (into OUT/dataset, the input
+    left untouched) and solves: the probe calibration lands near PLUS's published one."""
+    cfg = PLUS_DATA / "PlusDeviceSet_fCal_Sim_SpatialCalibration_2.0.xml"
+    seq = PLUS_DATA / "fCal_Test_Calibration_3NWires_fCal2.0.igs.mha"
+    assert run_cli("import-plus", cfg, seq, tmp_path / "rec").returncode == 0
+    before = sorted(p.name for p in (tmp_path / "rec").iterdir())
+    proc = run_cli("calibrate", tmp_path / "rec", "--out", tmp_path / "out", "--quiet")
+    assert proc.returncode == 0, proc.stderr
+    assert sorted(p.name for p in (tmp_path / "rec").iterdir()) == before
+    result = yaml.safe_load((tmp_path / "out" / "result.yaml").read_text())
+    T = np.asarray(result["transforms"]["T_probe_image"]["matrix"])
+    s_u, s_v = result["pixel_spacing"]["us"]["value"]
+    ours = T @ np.diag([s_u, s_v, 1.0, 1.0])
+    plus = np.array([[-0.000519165, 0.0744587, 0.000837223, 11.2137],
+                     [-0.0803067, -6.68987e-05, 0.00174527, 48.4162],
+                     [0.00181709, -0.000804192, 0.0773718, -0.398993], [0, 0, 0, 1]])
+    centre = np.array([410.0, 308.0, 0.0, 1.0])
+    # PLUS's own test tolerance on these recordings is 1.0 mm
+    assert np.linalg.norm((ours - plus) @ centre) < PLUS_TOLERANCE_MM
