@@ -402,6 +402,7 @@ def _camera_views(rng, n, R_world_board, p_world_board, K, board_pts, motion="fr
     dist = np.array(K["dist"])
     centre = board_pts.mean(axis=0)
     R_out, t_out, uv_out = [], [], []
+    first = None  # the first accepted view, which the restricted motions start from
     while len(R_out) < n:
         # camera centre on a cap above the board (board z axis points away from the camera side)
         tilt = np.radians(rng.uniform(5, 35))
@@ -417,9 +418,9 @@ def _camera_views(rng, n, R_world_board, p_world_board, K, board_pts, motion="fr
         y = np.cross(z, x)
         R_bc = np.column_stack([x, y, z]) @ Rotation.from_euler(
             "z", rng.uniform(-30, 30), degrees=True).as_matrix()
-        if R_out and motion == "translation":
+        if first is not None and motion == "translation":
             R_bc, c_board = first[0], first[1] + rng.uniform(-0.05, 0.05, size=3)
-        elif R_out and motion == "one_axis":
+        elif first is not None and motion == "one_axis":
             Rz = Rotation.from_euler("z", rng.uniform(-40, 40), degrees=True).as_matrix()
             shift = np.array([*rng.uniform(-0.05, 0.05, size=2), 0.0])
             R_bc, c_board = Rz @ first[0], Rz @ (first[1] - centre) + centre + shift
@@ -429,7 +430,7 @@ def _camera_views(rng, n, R_world_board, p_world_board, K, board_pts, motion="fr
         if (uv.min(axis=0) < 10).any() or (uv[:, 0] > CAMERA_SIZE[0] - 10).any() or (
                 uv[:, 1] > CAMERA_SIZE[1] - 10).any():
             continue
-        if not R_out:
+        if first is None:
             first = (R_bc, c_board)
         R_wc, t_wc = compose(R_world_board, p_world_board, R_bc, c_board)
         R_out.append(R_wc)

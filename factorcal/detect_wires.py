@@ -17,7 +17,6 @@ from __future__ import annotations
 import itertools
 import os
 import time
-import uuid
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,6 +25,7 @@ import cv2
 import numpy as np
 
 from factorcal.errors import InputError
+from factorcal.files import write_atomic
 from factorcal.errors import Shown as _Shown
 import yaml
 
@@ -377,16 +377,6 @@ def detect_sequence(sequence, config=None, params: dict | None = None, *,
     return rows, summary
 
 
-def _atomic_write(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:8]}")
-    try:
-        tmp.write_text(text)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-
-
 def write_observations(dataset_dir: str | os.PathLike, config=None, params: dict | None = None, *,
                        sigma_px: float = 1.0, file: str = "us_wires.csv",
                        sensor: str = "us", target: str = "wires", progress: bool = False) -> dict:
@@ -438,10 +428,10 @@ def write_observations(dataset_dir: str | os.PathLike, config=None, params: dict
             continue  # a frame the import dropped
         out.append(f"{t_text.get(t, repr(t))},{u:.3f},{v:.3f},{j}")
         n_rows += 1
-    _atomic_write(ds / file, "\n".join(out) + "\n")
+    write_atomic(ds / file, "\n".join(out) + "\n")
     obs = [o for o in (doc.get("observations") or []) if o.get("file") != file]
     obs.append({"sensor": sensor, "target": target, "file": file, "sigma_px": float(sigma_px)})
     doc["observations"] = obs
-    _atomic_write(doc_path, yaml.safe_dump(doc, sort_keys=False, width=100))
+    write_atomic(doc_path, yaml.safe_dump(doc, sort_keys=False, width=100))
     summary = dict(summary, rows=n_rows, file=file)
     return summary

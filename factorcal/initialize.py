@@ -259,7 +259,6 @@ def _robot_world(items, n, init):
 
 
 def _solve_ultrasound(problem, init, views, pending):
-    ds = problem.ds
     systems: dict = {}
     for grp in problem.groups:
         if grp.kind not in ("us_point", "us_wire"):

@@ -12,13 +12,13 @@ import base64
 import html
 import io
 import math
-import os
 import re
-import tempfile
 from pathlib import Path
 
 import numpy as np
 import yaml
+
+from .files import write_atomic
 
 #: 95 % two-sided bound of a normal variable, in sigmas.
 Z95 = 1.96
@@ -290,25 +290,6 @@ def fig_outliers(outliers: list) -> bytes:
 # writing
 # ---------------------------------------------------------------------------------------------
 
-def _write_atomic(path: Path, data: bytes) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 _CSS = """
 body{font-family:system-ui,-apple-system,Segoe UI,Helvetica,Arial,sans-serif;margin:12px 18px;
 color:#222;font-size:14px}
@@ -555,9 +536,9 @@ def write_report(result_dir) -> tuple[Path, Path]:
     h.append("</body></html>")
 
     for fname, _, png in figures:
-        _write_atomic(result_dir / fname, png)
+        write_atomic(result_dir / fname, png)
     html_path = result_dir / "report.html"
     md_path = result_dir / "report.md"
-    _write_atomic(html_path, "\n".join(h).encode("utf-8"))
-    _write_atomic(md_path, ("\n".join(m) + "\n").encode("utf-8"))
+    write_atomic(html_path, "\n".join(h).encode("utf-8"))
+    write_atomic(md_path, ("\n".join(m) + "\n").encode("utf-8"))
     return html_path, md_path

@@ -241,7 +241,6 @@ def consistency_warnings(problem: Problem, stats: dict) -> list[str]:
     shrink = max(1.0 - problem.n_params / problem.n_residuals, 1e-3)  # what the fit absorbs
     tail = (1 - CONSISTENCY_PROBABILITY) / 2
     for label, s in stats.items():
-        m = s["m"]
         n_out = int(np.sum(s["outlier"]))
         if n_out:
             times = np.unique(s["t"][s["outlier"]])

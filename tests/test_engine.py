@@ -16,7 +16,7 @@ from factorcal.datasets.rigs import RIGS, simulate
 from factorcal.engine import Problem
 from factorcal.factors import us_point
 from factorcal.initialize import initial_values
-from factorcal.lie import compose, inverse, se3_exp
+from factorcal.lie import compose, se3_exp
 from factorcal.solve import calibrate
 
 #: Central differences with this step (rad / m, or relative for vectors).

@@ -4,7 +4,6 @@ agrees with a Monte Carlo of the pose covariance, and it works from result.yaml 
 from __future__ import annotations
 
 import base64
-import io
 import math
 import re
 import os
