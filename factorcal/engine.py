@@ -388,7 +388,7 @@ class Problem:
         var = self.sigma_meas**2
         for d, idx in self.blocks.items():
             Jdb = Jd[idx]  # (nb, d, S6)
-            S = np.einsum("bik,k,bjk->bij", Jdb, self.sigma_delta_sq, Jdb)
+            S = (Jdb * self.sigma_delta_sq) @ np.swapaxes(Jdb, 1, 2)  # J Sigma J^T
             S[:, np.arange(d), np.arange(d)] += var[idx]
             diag = S[:, np.arange(d), np.arange(d)]
             S[:, np.arange(d), np.arange(d)] = diag / np.maximum(self.weights[idx], MIN_WEIGHT)
@@ -417,7 +417,7 @@ class Problem:
         for d, lists in by_size.items():
             idx = np.stack(lists)
             Jdb = Jd[idx]
-            S = np.einsum("bik,k,bjk->bij", Jdb, self.sigma_delta_sq, Jdb)
+            S = (Jdb * self.sigma_delta_sq) @ np.swapaxes(Jdb, 1, 2)  # J Sigma J^T
             S[:, np.arange(d), np.arange(d)] += var[idx]
             x = np.linalg.solve(_cholesky(S), r[idx][..., None])[..., 0]
             total += float(np.sum(x**2))
