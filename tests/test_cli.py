@@ -137,7 +137,8 @@ def test_unknown_rig_is_refused(tmp_path):
     assert "bxp" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
 
 
-PLUS_DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "plus_fcal_nwire"
+from plus_data import DATA as PLUS_DATA  # noqa: E402
+from plus_data import PLUS_IMAGE_TO_PROBE  # noqa: E402
 
 
 @pytest.mark.skipif(not PLUS_DATA.is_dir(), reason="PLUS recordings not found under shared/data")
@@ -181,9 +182,7 @@ def test_plus_recording_to_result_in_two_commands(tmp_path):
     T = np.asarray(result["transforms"]["T_probe_image"]["matrix"])
     s_u, s_v = result["pixel_spacing"]["us"]["value"]
     ours = T @ np.diag([s_u, s_v, 1.0, 1.0])
-    plus = np.array([[-0.000519165, 0.0744587, 0.000837223, 11.2137],
-                     [-0.0803067, -6.68987e-05, 0.00174527, 48.4162],
-                     [0.00181709, -0.000804192, 0.0773718, -0.398993], [0, 0, 0, 1]])
+    plus = np.vstack([PLUS_IMAGE_TO_PROBE["2.0"], [0, 0, 0, 1]])
     centre = np.array([410.0, 308.0, 0.0, 1.0])
     # PLUS's own test tolerance on these recordings is 1.0 mm
     assert np.linalg.norm((ours - plus) @ centre) < PLUS_TOLERANCE_MM
