@@ -13,6 +13,7 @@ Rigs:
     robotic_us         seed 002's whole cell: robot-held tracked probe, Z phantom; tracker in
                        the base, marker on the flange, image in the marker, spacing all unknown.
     handeye            seed 004: eye-in-hand camera, 8x6 board of 25 mm, unknown intrinsics.
+    camera_intrinsics  seed 003's camera calibration: a hand-held board, one pose per view.
     dual_robot         seed 003: a camera on each robot, one shared board, T_base1_base2 unknown.
     tracker_robot      seed 002: tracker to robot from tracked marker poses (AX = YB).
     pointer_touch      seed 003: pointer tips of two robots touching, T_base1_base2 unknown.
@@ -482,6 +483,25 @@ def rig_handeye(rng, seed, n=20, motion="free"):
     return w
 
 
+def rig_camera_intrinsics(rng, seed, n=15):
+    """Seed 003's camera calibration: a board held in front of the camera in n poses (each an
+    unknown of its own), intrinsics unknown; the twin of OpenCV's calibrateCamera sample."""
+    w = RigWriter("camera_intrinsics", seed, rng)
+    K = _camera_intrinsics(rng)
+    pts = _board_points(BOARD["rows"], BOARD["cols"], BOARD["square_mm"] * MM)
+    R_wc, t_wc, uv = _camera_views(rng, n, np.eye(3), np.zeros(3), K, pts)  # world = board
+    w.transforms.append({"parent": "camera", "child": "board", "unknown": "per_sample"})
+    w.sensors["cam"] = {"kind": "camera", "frame": "camera", "model": "opencv5",
+                        "intrinsics": "unknown", "image_size": list(CAMERA_SIZE)}
+    w.truth["intrinsics"]["cam"] = {k: (float(v) if k != "dist" else [float(x) for x in v])
+                                    for k, v in K.items()}
+    _board_target(w)
+    t = np.arange(n) * 1.0
+    w.observation({"sensor": "cam", "target": "board", "sigma_px": CORNER_SIGMA_PX},
+                  "corners.csv", ["t", "corner", "u", "v"], _corner_rows(t, uv, rng))
+    return w
+
+
 def rig_dual_robot(rng, seed, n=15):
     w = RigWriter("dual_robot", seed, rng)
     pts = _board_points(BOARD["rows"], BOARD["cols"], BOARD["square_mm"] * MM)
@@ -573,6 +593,7 @@ RIGS = {
     "zphantom_tracked": rig_zphantom_tracked,
     "robotic_us": rig_robotic_us,
     "handeye": rig_handeye,
+    "camera_intrinsics": rig_camera_intrinsics,
     "dual_robot": rig_dual_robot,
     "tracker_robot": rig_tracker_robot,
     "pointer_touch": rig_pointer_touch,

@@ -53,9 +53,16 @@ def _parser() -> argparse.ArgumentParser:
     r = sub.add_parser("report", help="write report.html (figures embedded) and report.md")
     r.add_argument("result_dir", type=Path, help="folder holding result.yaml")
 
-    t = sub.add_parser("detect", help="segment a dataset's raw images into observation CSVs "
-                       "(N-wire phantoms in PLUS recordings)")
-    t.add_argument("dataset", type=Path, help="dataset made by factorcal import-plus")
+    t = sub.add_parser("detect", help="segment raw images into observation CSVs: the N-wires "
+                       "of an imported PLUS recording, or a checkerboard in a folder of images")
+    t.add_argument("dataset", type=Path, help="dataset made by factorcal import-plus, or with "
+                   "--chessboard a folder of camera images")
+    t.add_argument("--chessboard", metavar="ROWSxCOLS", help="inner corners, e.g. 6x9")
+    t.add_argument("--square", type=float, help="checkerboard square (mm)")
+    t.add_argument("--detector", choices=("classic", "sb"), default="classic",
+                   help="classic: findChessboardCorners + cornerSubPix (OpenCV's sample); "
+                   "sb: findChessboardCornersSB")
+    t.add_argument("--out", type=Path, help="with --chessboard: the dataset folder to write")
     t.add_argument("--config", type=Path, help="PLUS config XML (default: the imported one)")
     t.add_argument("--sigma-px", type=float, default=1.0,
                    help="detection noise written with the observation (px, default 1)")
@@ -92,6 +99,8 @@ def main(argv=None) -> int:
             html, md = _report(args.result_dir)
             print(f"report: {html}\nsummary: {md}")
             return 0
+        if args.command == "detect" and args.chessboard:
+            return _detect_chessboard(args)
         if args.command == "detect":
             from .detect_wires import write_observations
 
@@ -161,6 +170,26 @@ def _with_observations(dataset: Path, out: Path, quiet: bool) -> Path:
         print(f"detected: all wires in {summary['found']} of {summary['usable']} frames "
               f"-> {work / summary['file']}")
     return work
+
+
+def _detect_chessboard(args) -> int:
+    from .detect_board import chessboard_dataset
+    from .errors import InputError
+
+    try:
+        rows, cols = (int(x) for x in args.chessboard.lower().split("x"))
+    except ValueError:
+        raise InputError("command line", "--chessboard", "ROWSxCOLS inner corners, e.g. 6x9",
+                         args.chessboard) from None
+    if args.square is None or not args.square > 0 or args.out is None:
+        raise InputError("command line", "--square / --out",
+                         "a square size in mm (> 0) and an output folder", Finding("missing"))
+    s = chessboard_dataset(args.dataset, rows, cols, args.square, args.out,
+                           method=args.detector)
+    print(f"board found in {s['found']} of {s['views']} images"
+          + (f" (not in {', '.join(s['skipped'])})" if s["skipped"] else ""))
+    print(f"dataset: {s['dataset'] / 'dataset.yaml'}")
+    return 0
 
 
 def _report(result_dir: Path):

@@ -108,7 +108,7 @@ class Edge:
     index: int  # position in the dataset's ``transforms`` list
     parent: str
     child: str
-    kind: str  # 'stream' | 'unknown' | 'known'
+    kind: str  # 'stream' | 'unknown' | 'known' | 'per_sample' (one unknown pose per time)
     stream: Stream | None = None  # for kind 'stream'
     R: np.ndarray | None = None  # (3, 3) for kind 'known'
     p: np.ndarray | None = None  # (3,) metres, for kind 'known'
@@ -627,10 +627,12 @@ def _transforms(ctx: _Ctx, root: Path, v) -> list[Edge]:
             stream = _load_stream(root, ctx, rel, f"{path}.stream", sig_rot, sig_tr)
             edges.append(Edge(i, parent, child, "stream", stream=stream))
         elif kind == "unknown":
-            if item["unknown"] is not True:
-                raise ctx.err(f"{path}.unknown", "true (or give stream: or value: instead)",
-                              _got(item["unknown"]))
-            edges.append(Edge(i, parent, child, "unknown"))
+            if item["unknown"] is not True and item["unknown"] != "per_sample":
+                raise ctx.err(f"{path}.unknown", "true or per_sample (or give stream: or value: "
+                              "instead)", _got(item["unknown"]))
+            # per_sample: one unknown pose per time, e.g. a hand-held board in each view
+            edges.append(Edge(i, parent, child,
+                              "unknown" if item["unknown"] is True else "per_sample"))
         else:
             R, p = _known_value(ctx, item["value"], f"{path}.value")
             edges.append(Edge(i, parent, child, "known", R=R, p=p))

@@ -48,10 +48,11 @@ CHOLESKY_JITTER = 1e-12
 @dataclass
 class Variable:
     name: str  # e.g. "T_flange_image", "pixel_spacing/us", "intrinsics/cam", "points/cross"
-    kind: str  # "pose" | "spacing" | "intrinsics" | "point"
+    kind: str  # "pose" | "pose_sample" | "spacing" | "intrinsics" | "point"
     dim: int
     key: int
     ref: object = None  # edge index, sensor name or target name
+    time: float | None = None  # the sample of a per-sample pose
 
 
 @dataclass
@@ -96,6 +97,7 @@ class Problem:
         self.groups: list[Group] = []
         self._make_observation_groups()
         self._make_loop_groups()
+        self._make_sample_variables()
         if not self.groups:
             if getattr(dataset, "images", None) is not None:
                 raise InputError(
@@ -137,6 +139,30 @@ class Problem:
         self.pose_var_of_edge = {
             v.ref: v for v in self.variables.values() if v.kind == "pose"
         }
+
+    def _make_sample_variables(self):
+        """One Pose3 per time for each ``unknown: per_sample`` edge, at the times of the rows
+        whose chains use it; each group keeps, per such edge, the variable of each of its
+        distinct times."""
+        self.sample_var: dict[tuple[int, int], Variable] = {}
+        per_sample = [e.index for e in self.ds.edges if e.kind == "per_sample"]
+        for i in per_sample:
+            e = self.graph.edge(i)
+            ticks = sorted({int(round(t / 1e-6)) for g in self.groups
+                            if any(s == i for s, _ in g.chain) for t in g.ut})
+            for tick in ticks:
+                name = f"T_{e.parent}_{e.child}@{tick * 1e-6:.6f}"
+                self.variables[name] = Variable(name, "pose_sample", POSE_DOF,
+                                                len(self.variables), i, tick * 1e-6)
+                self.sample_var[(i, tick)] = self.variables[name]
+        for g in self.groups:
+            self.attach_sample_vars(g)
+
+    def attach_sample_vars(self, g: Group) -> None:
+        """Per per-sample edge of the group's chain: the variable name of each distinct time."""
+        g.data["sample_vars"] = {
+            i: [self.sample_var[(i, int(round(t / 1e-6)))].name for t in g.ut]
+            for i, _ in g.chain if self.graph.edge(i).kind == "per_sample"}
 
     # --- observation groups ------------------------------------------------------------------
     def _make_observation_groups(self):
@@ -283,6 +309,9 @@ class Problem:
         if e.kind == "stream":
             idx = grp.samples[i]
             R, t = e.stream.R[idx], e.stream.p[idx]
+        elif e.kind == "per_sample":
+            poses = [values[name] for name in grp.data["sample_vars"][i]]
+            R, t = np.stack([p[0] for p in poses]), np.stack([p[1] for p in poses])
         elif e.kind == "known":
             R, t = np.broadcast_to(e.R, (n, 3, 3)), np.broadcast_to(e.p, (n, 3))
         else:
@@ -336,6 +365,12 @@ class Problem:
                 e = self.graph.edge(i)
                 if e.kind == "unknown":
                     J[sl, self.var_cols[self.pose_var_of_edge[i].name]] += Jk
+                elif e.kind == "per_sample":  # each row into the columns of its own time
+                    start = np.array([self.var_cols[n].start
+                                      for n in grp.data["sample_vars"][i]])[grp.uidx]
+                    rows = (grp.offset + np.arange(grp.size)).reshape(grp.n, m)
+                    cols = start[:, None] + np.arange(POSE_DOF)
+                    J[rows[:, :, None], cols[:, None, :]] += Jk.reshape(grp.n, m, POSE_DOF)
                 elif e.kind == "stream":
                     c = self.stream_col[i]
                     Jd[sl, c : c + POSE_DOF] += Jk  # sign irrelevant: enters as J Sigma J^T
@@ -445,7 +480,7 @@ def _cholesky(S):
 def read_values(problem: Problem, values: gtsam.Values) -> dict:
     out = {}
     for v in problem.variables.values():
-        if v.kind == "pose":
+        if v.kind in ("pose", "pose_sample"):
             P = values.atPose3(v.key)
             out[v.name] = (P.rotation().matrix(), P.translation())
         else:
@@ -457,7 +492,7 @@ def write_values(problem: Problem, init: dict) -> gtsam.Values:
     values = gtsam.Values()
     for v in problem.variables.values():
         x = init[v.name]
-        if v.kind == "pose":
+        if v.kind in ("pose", "pose_sample"):
             values.insert(v.key, gtsam.Pose3(gtsam.Rot3(np.asarray(x[0])), np.asarray(x[1])))
         else:
             values.insert(v.key, np.asarray(x, dtype=float).reshape(-1))

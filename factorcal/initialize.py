@@ -81,6 +81,11 @@ def _segments(problem: Problem, grp: Group, init: dict, pending: set):
             if name in pending:
                 items.append(("var", name, not fwd))
                 continue
+        if e.kind == "per_sample":
+            names = [grp.data["sample_vars"][i][k] for k in grp.uidx]  # one per row
+            if any(n in pending for n in names):
+                items.append(("pvar", names, not fwd))
+                continue
         R, t = problem.edge_poses(grp, init, step)
         if items and items[-1][0] == "const":
             R, t = compose(items[-1][1], items[-1][2], R, t)
@@ -177,6 +182,7 @@ def _camera_views(problem: Problem, init: dict) -> list:
                 continue
             t = np.array([per_view[k][1] for k in sel])
             view = Group.build("loop", grp.chain, t, problem.graph, label=grp.label)
+            problem.attach_sample_vars(view)
             Rm = np.stack([poses[k][0] for k in sel])
             tm = np.stack([poses[k][1] for k in sel])
             views.append((view, Rm, tm))
@@ -209,6 +215,18 @@ def _merge(items):
 def _solve_loops(problem, init, views, pending):
     candidates = []
     for n, items in _loop_items(problem, init, views, pending):
+        per_sample = [j for j, it in enumerate(items) if it[0] == "pvar"]
+        if per_sample:
+            if len(per_sample) == 1 and not any(it[0] == "var" for it in items):
+                # C1 X_i C2 = I at every sample: each sample's own pose, X_i = C1^-1 C2^-1
+                v = per_sample[0]
+                R1, t1 = _product(items[:v], n)
+                R2, t2 = _product(items[v + 1:], n)
+                R, t = compose(*inverse(R1, t1), *inverse(R2, t2))
+                for k, name in enumerate(items[v][1]):
+                    _set_pose(init, name, items[v][2], R[k], t[k])
+                return set(items[v][1])
+            continue
         names = {it[1] for it in items if it[0] == "var"}
         if 1 <= len(names) <= 2 and len([it for it in items if it[0] == "var"]) == len(names):
             candidates.append((len(names), n, items))
@@ -266,7 +284,7 @@ def _solve_ultrasound(problem, init, views, pending):
         items = _segments(problem, grp, init, pending)
         # chain image -> target = E1 * rest; E1 must be the only uninitialised pose
         first, rest = items[0], items[1:]
-        if any(it[0] == "var" for it in rest):
+        if first[0] == "pvar" or any(it[0] in ("var", "pvar") for it in rest):
             continue
         sensor = grp.obs.sensor
         x_name = first[1] if first[0] == "var" else None
@@ -394,8 +412,8 @@ def _solve_point_pairs(problem, init, views, pending):
         if target.position is None:
             continue
         items = _segments(problem, grp, init, pending)
-        var = [j for j, it in enumerate(items) if it[0] == "var"]
-        if len(var) != 1 or grp.n < MIN_VIEWS:
+        var = [j for j, it in enumerate(items) if it[0] in ("var", "pvar")]
+        if len(var) != 1 or items[var[0]][0] == "pvar" or grp.n < MIN_VIEWS:
             continue
         j = var[0]
         # tip = P Y S p  ->  P^-1 tip = Y (S p)

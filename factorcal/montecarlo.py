@@ -68,6 +68,8 @@ def rig_table(rig: str, runs) -> list[str]:
     sol0 = runs[0][0]
     lines = []
     for v in sol0.problem.variables.values():
+        if v.kind == "pose_sample":
+            continue
         errs = np.array([variable_error(s, v, t) for s, t, _ in runs])
         ne = np.array([nees(s, v, t) for s, t, _ in runs])
         lo, hi = nees_band(v.dim, len(runs))

@@ -30,6 +30,9 @@ UNOBSERVABLE_SIGMA = 50.0
 #: A direction made mostly of distortion coefficients (high orders trade off outside the
 #: observed field) is only ever called weak: the solve goes on and reports its sigma.
 DISTORTION_SHARE = 0.5
+#: A weak direction made mostly of per-view nuisance poses is not reported (the unknowns it
+#: touches carry its effect in their own sigma).
+NUISANCE_SHARE = 0.5
 _UNIT_TEXT = {"rot": "deg", "trans": "mm", "spacing": "% of the spacing", "intrinsics": "px-units",
               "point": "mm"}
 #: Relative eigenvalue below which a direction is numerically singular, whatever its scale.
@@ -53,7 +56,7 @@ def _scales(problem, values) -> np.ndarray:
     out = np.zeros(problem.n_params)
     for v in problem.variables.values():
         sl = problem.var_cols[v.name]
-        if v.kind == "pose":
+        if v.kind in ("pose", "pose_sample"):
             out[sl] = [ROTATION_UNIT_RAD] * 3 + [TRANSLATION_UNIT_M] * 3
         elif v.kind == "spacing":
             out[sl] = SPACING_UNIT_RELATIVE * np.maximum(np.abs(values[v.name]), 1e-9)
@@ -68,7 +71,7 @@ def _parts(problem):
     """(label, variable, slice, kind) for each named part of the parameter vector."""
     for v in problem.variables.values():
         sl = problem.var_cols[v.name]
-        if v.kind == "pose":
+        if v.kind in ("pose", "pose_sample"):
             e = problem.graph.edge(v.ref)
             yield (f"rotation of {v.name}", v, slice(sl.start, sl.start + 3), "rot", e.parent)
             yield (f"translation of {v.name}", v, slice(sl.start + 3, sl.stop), "trans",
@@ -89,13 +92,29 @@ def _axis_text(d: np.ndarray, frame: str) -> str:
 
 
 def _describe(problem, values, N: np.ndarray) -> str:
-    """Name the parts that a set of directions N (scaled parameter space, P x k) moves."""
+    """Name the parts that a set of directions N (scaled parameter space, P x k) moves; the
+    per-view poses of one edge are named once, by their largest part."""
     phrases = []
     total = float(np.sum(N**2))
-    for label, v, sl, kind, parent in _parts(problem):
+    per_view: dict = {}  # (label without the time, kind) -> (share sum, count, best part)
+    for part in _parts(problem):
+        label, v, sl, kind, parent = part
+        if v.kind == "pose_sample":
+            share = float(np.sum(N[sl] ** 2)) / total
+            key = (label.split("@")[0], kind)
+            s, c, best = per_view.get(key, (0.0, 0, None))
+            if best is None or share > best[0]:
+                best = (share, part)
+            per_view[key] = (s + share, c + (share > PART_SHARE / 10), best)
+    parts = [p for p in _parts(problem) if p[1].kind != "pose_sample"]
+    for (label, kind), (s, c, best) in per_view.items():
+        if s >= PART_SHARE:
+            lbl, v, sl, k, parent = best[1]
+            parts.append((f"{label} ({c} views)", v, sl, k, parent))
+    for label, v, sl, kind, parent in parts:
         block = N[sl]
         share = float(np.sum(block**2)) / total
-        if share < PART_SHARE:
+        if share < PART_SHARE and "views)" not in label:
             continue
         if kind in ("rot", "trans"):
             R = values[v.name][0]
@@ -165,12 +184,19 @@ def analyse(problem, values: dict) -> list[Finding]:
     lam_max = max(float(lam[-1]), 1e-300)
     sigma = 1.0 / np.sqrt(np.maximum(lam, lam_max * 1e-300))
     findings, unobservable = [], []
+    nuisance = np.zeros(problem.n_params, bool)  # per-view poses: reported only if singular
+    for v in problem.variables.values():
+        if v.kind == "pose_sample":
+            nuisance[problem.var_cols[v.name]] = True
     for j in np.flatnonzero(sigma > WEAK_SIGMA):
         kind, dist_share = _dominant(problem, V[:, j])
         singular = lam[j] < lam_max * SINGULAR_RELATIVE
+        nuisance_share = float(np.sum(V[nuisance, j] ** 2))
         if dist_share < DISTORTION_SHARE and (singular or sigma[j] > UNOBSERVABLE_SIGMA):
             unobservable.append(j)
             continue
+        if nuisance_share > NUISANCE_SHARE:
+            continue  # a per-view pose trading with the others: the unknowns' sigma say it
         findings.append(Finding(
             "weak", float(sigma[j]),
             f"{_describe(problem, values, V[:, [j]])} is weakly observed "
@@ -193,7 +219,7 @@ def sanitized(problem, values: dict) -> dict:
     out = dict(values)
     for v in problem.variables.values():
         x = out.get(v.name)
-        if v.kind == "pose":
+        if v.kind in ("pose", "pose_sample"):
             ok = x is not None and np.all(np.isfinite(x[0])) and np.all(np.isfinite(x[1]))
             if not ok:
                 out[v.name] = (np.eye(3), np.zeros(3))

@@ -64,7 +64,13 @@ def result_document(solution) -> dict:
         f"t_x, t_y, t_z ({unit})], child-frame axes"
     )
     transforms, spacing, intrinsics, points = {}, {}, {}, {}
+    samples: dict = {}
     for v in problem.variables.values():
+        if v.kind == "pose_sample":  # nuisance poses, one per view: counted, not listed
+            e = problem.graph.edge(v.ref)
+            samples.setdefault(f"T_{e.parent}_{e.child}", 0)
+            samples[f"T_{e.parent}_{e.child}"] += 1
+            continue
         x, cov = solution.values[v.name], solution.covariance[v.name]
         std = np.sqrt(np.diag(cov))
         if v.kind == "pose":
@@ -86,6 +92,8 @@ def result_document(solution) -> dict:
             entry["std"]["dist"] = _list(std[4:])
             intrinsics[v.ref] = entry
     doc["transforms"] = transforms
+    if samples:
+        doc["per_sample_poses"] = {name: {"count": n} for name, n in samples.items()}
     if spacing:
         doc["pixel_spacing"] = spacing
     if intrinsics:

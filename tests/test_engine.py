@@ -31,7 +31,7 @@ EQUIVALENCE_EST_SIGMA = 0.05
 
 def _perturbed(x, v, c, eps):
     out = dict(x)
-    if v.kind == "pose":
+    if v.kind in ("pose", "pose_sample"):
         e = np.zeros(6)
         e[c] = eps
         out[v.name] = compose(*x[v.name], *se3_exp(e))
@@ -51,14 +51,14 @@ def test_problem_jacobian_matches_central_differences(tmp_path, rig):
     rng = np.random.default_rng(7)
     # move away from the (near-zero residual) initial point, not only at identity
     for v in problem.variables.values():
-        if v.kind == "pose":
+        if v.kind in ("pose", "pose_sample"):
             x[v.name] = compose(*x[v.name], *se3_exp(rng.normal(size=6) * 1e-2))
         else:
             x[v.name] = x[v.name] * (1 + rng.normal(size=v.dim) * 1e-3)
     r, J, _, _ = problem.evaluate(x)
     for v in problem.variables.values():
         for c in range(v.dim):
-            eps = FD_STEP if v.kind == "pose" else FD_STEP * max(abs(x[v.name][c]), 1e-3)
+            eps = FD_STEP if v.kind in ("pose", "pose_sample") else FD_STEP * max(abs(x[v.name][c]), 1e-3)
             rp = problem.evaluate(_perturbed(x, v, c, eps), want_jacobian=False)[0]
             rm = problem.evaluate(_perturbed(x, v, c, -eps), want_jacobian=False)[0]
             num = (rp - rm) / (2 * eps)

@@ -82,7 +82,8 @@ def test_mean_nees_inside_chi2_band(runs, rig):
     per_var: dict[str, list] = {}
     for sol, _, truth in runs(rig):
         for v in sol.problem.variables.values():
-            per_var.setdefault(v.name, []).append(nees(sol, v, truth))
+            if v.kind != "pose_sample":  # per-view nuisance poses have no truth file entry
+                per_var.setdefault(v.name, []).append(nees(sol, v, truth))
     for name, values in per_var.items():
         lo, hi = nees_band(sol.problem.variables[name].dim, len(values), NEES_BAND_PROBABILITY)
         mean = float(np.mean(values))
