@@ -147,13 +147,19 @@ def outlier_table(rigs, seeds: int, fraction: float):
                     sol = calibrate(d)
                     truth = yaml.safe_load((d / "truth.yaml").read_text())
                     for v in sol.problem.variables.values():
-                        if v.kind == "pose":
+                        if v.kind in ("pose", "intrinsics"):
                             errs.setdefault(v.name, []).append(variable_error(sol, v, truth))
                 rms[case] = {n: (np.sqrt(np.mean(np.sum(np.square(e)[:, 3:], 1))) / MM,
                                  np.degrees(np.sqrt(np.mean(np.sum(np.square(e)[:, :3], 1)))))
+                             if not n.startswith("intrinsics/") else
+                             (np.sqrt(np.mean(np.sum(np.square(e)[:, :4], 1))), None)
                              for n, e in errs.items()}
             for n, (tc, rc) in rms["clean"].items():
                 to, ro = rms["outliers"][n]
+                if rc is None:  # intrinsics: fx, fy, cx, cy as one vector, px
+                    print(f"| {rig} | {n} | {tc:.3f} px | {to:.3f} px | {to / tc:.2f} |",
+                          flush=True)
+                    continue
                 print(f"| {rig} | {n} | {tc:.3f} mm / {rc:.3f} deg | {to:.3f} mm / {ro:.3f} deg "
                       f"| {to / tc:.2f}, {ro / rc:.2f} |", flush=True)
 

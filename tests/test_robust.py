@@ -42,9 +42,14 @@ def test_gross_outliers_cost_at_most_half_again_the_clean_error(tmp_path, rig):
             sol = calibrate(d)
             truth = yaml.safe_load((d / "truth.yaml").read_text())
             for v in sol.problem.variables.values():
-                if v.kind == "pose":
+                if v.kind in ("pose", "intrinsics"):
                     errors[case].setdefault(v.name, []).append(variable_error(sol, v, truth))
     for name, clean in errors["clean"].items():
+        if name.startswith("intrinsics/"):  # fx, fy, cx, cy in px, as one 4-vector
+            rms = [np.sqrt(np.mean(np.sum(np.square(errors[c][name])[:, :4], axis=1)))
+                   for c in ("clean", "outliers")]
+            assert rms[1] <= MAX_ERROR_RATIO * rms[0], f"{rig} {name}: x{rms[1] / rms[0]:.2f}"
+            continue
         (t_clean, r_clean), (t_out, r_out) = _rms(clean), _rms(errors["outliers"][name])
         assert t_out <= MAX_ERROR_RATIO * t_clean, f"{rig} {name}: x{t_out / t_clean:.2f} trans"
         assert r_out <= MAX_ERROR_RATIO * r_clean, f"{rig} {name}: x{r_out / r_clean:.2f} rot"
