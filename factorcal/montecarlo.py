@@ -99,11 +99,15 @@ def main(argv=None):
     p.add_argument("--rigs", default=",".join(RIGS))
     p.add_argument("--scaling", action="store_true",
                    help="also time zphantom_tracked at 300 ... 10,000 frames")
+    p.add_argument("--baselines", action="store_true",
+                   help="instead: the handeye rig against OpenCV's hand-eye methods")
     p.add_argument("--outliers", type=float, default=0.0,
                    help="instead: error with this fraction of gross outliers vs clean, per rig")
     args = p.parse_args(argv)
     if args.outliers > 0:
         return outlier_table(args.rigs.split(","), args.seeds, args.outliers)
+    if args.baselines:
+        return hand_eye_table(args.seeds)
     with tempfile.TemporaryDirectory() as tmp:
         print(f"Monte Carlo, {args.seeds} seeds per rig: RMS error against truth, RMS of the "
               "reported 1-sigma, mean NEES [99 % band]\n")
@@ -128,6 +132,41 @@ def main(argv=None):
                 print(f"| {n} | {runs[0][0].problem.n_residuals} | "
                       f"{np.median([r[2] for r in runs]):.2f} s | {runs[0][0].iterations} |",
                       flush=True)
+
+
+def hand_eye_errors(seeds, workdir: Path) -> dict:
+    """method -> (N, 6) errors of T_flange_camera on the handeye rig, the same data for all."""
+    from .baselines import hand_eye_baselines
+    from .dataset import load_dataset
+
+    out: dict[str, list] = {}
+    for seed in seeds:
+        d = Path(workdir) / f"handeye_{seed}"
+        simulate("handeye", d, seed=seed)
+        truth = yaml.safe_load((d / "truth.yaml").read_text())["transforms"]["T_flange_camera"]
+        M = np.asarray(truth["matrix"], float)
+        M[:3, 3] *= MM
+        ds = load_dataset(d)
+        found = {"factorcal joint": calibrate(ds).values["T_flange_camera"],
+                 **hand_eye_baselines(ds)}
+        for name, (R, t) in found.items():
+            e = gtsam.Pose3.Logmap(gtsam.Pose3(gtsam.Rot3(R), t).between(gtsam.Pose3(M)))
+            out.setdefault(name, []).append(e)
+    return {k: np.asarray(v) for k, v in out.items()}
+
+
+def hand_eye_table(seeds: int):
+    print(f"handeye rig (seed 004's UR5 twin, unknown intrinsics), {seeds} seeds: RMS error of "
+          "T_flange_camera; OpenCV's methods get calibrateCamera's board poses\n")
+    print("| method | translation | rotation | ratio to joint (trans, rot) |")
+    print("|---|---|---|---|")
+    with tempfile.TemporaryDirectory() as tmp:
+        errs = hand_eye_errors(range(seeds), Path(tmp))
+    rms = {k: (np.sqrt(np.mean(np.sum(e[:, 3:] ** 2, 1))) / MM,
+               np.degrees(np.sqrt(np.mean(np.sum(e[:, :3] ** 2, 1))))) for k, e in errs.items()}
+    t0, r0 = rms["factorcal joint"]
+    for k, (t, r) in rms.items():
+        print(f"| {k} | {t:.3f} mm | {r:.3f} deg | {t / t0:.2f}, {r / r0:.2f} |")
 
 
 def outlier_table(rigs, seeds: int, fraction: float):
