@@ -145,7 +145,6 @@ def _with_observations(dataset: Path, out: Path, quiet: bool) -> Path:
     OUT/dataset and segmented there: one command from recording to result, the input left as
     it is."""
     import shutil
-    import tempfile
 
     from .dataset import load_dataset
 
@@ -154,18 +153,12 @@ def _with_observations(dataset: Path, out: Path, quiet: bool) -> Path:
         return dataset
     from .detect_wires import write_observations
 
-    out.mkdir(parents=True, exist_ok=True)
+    from .files import atomic_dir
+
     work = out / "dataset"
-    tmp = Path(tempfile.mkdtemp(prefix=".dataset.", dir=out))
-    try:
+    with atomic_dir(work) as tmp:
         shutil.copytree(dataset, tmp, dirs_exist_ok=True)
         summary = write_observations(tmp, progress=not quiet)
-        if work.exists():
-            shutil.rmtree(work)
-        tmp.rename(work)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     if not quiet:
         print(f"detected: all wires in {summary['found']} of {summary['usable']} frames "
               f"-> {work / summary['file']}")

@@ -14,8 +14,6 @@ from __future__ import annotations
 
 import csv
 import io
-import shutil
-import tempfile
 from pathlib import Path
 
 import cv2
@@ -23,7 +21,7 @@ import numpy as np
 import yaml
 
 from .errors import InputError, Shown
-from .files import write_atomic
+from .files import atomic_dir
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 #: Corner noise written with the observation (px): OpenCV's own RMS on its sample is 0.39 px.
@@ -86,16 +84,8 @@ def chessboard_dataset(images_dir, rows: int, cols: int, square_mm: float, out_d
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(["t", "corner", "u", "v"])
     w.writerows(rows_out)
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
-    try:
-        write_atomic(tmp / "corners.csv", buf.getvalue())
-        write_atomic(tmp / "dataset.yaml", yaml.safe_dump(doc, sort_keys=False))
-        if out_dir.exists():
-            shutil.rmtree(out_dir)
-        tmp.rename(out_dir)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+    with atomic_dir(out_dir) as tmp:
+        (tmp / "corners.csv").write_text(buf.getvalue())
+        (tmp / "dataset.yaml").write_text(yaml.safe_dump(doc, sort_keys=False))
     return {"views": len(files), "found": len(files) - len(skipped), "skipped": skipped,
             "files": [f.name for f in files], "dataset": out_dir}

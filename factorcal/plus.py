@@ -33,7 +33,6 @@ import math
 import os
 import re
 import shutil
-import uuid
 import xml.etree.ElementTree as ET
 import zlib
 from dataclasses import dataclass, field
@@ -44,6 +43,7 @@ import yaml
 from scipy.spatial.transform import Rotation
 
 from factorcal.errors import InputError
+from factorcal.files import atomic_dir
 from factorcal.errors import Shown as _Shown
 
 __all__ = [
@@ -752,12 +752,7 @@ def import_plus(config: str | os.PathLike | Config, sequence: str | os.PathLike 
         raise InputError(os.fspath(out), "OUT_DIR",
                          "a directory that does not exist yet or is empty (or overwrite)",
                          _Shown("a non-empty directory"))
-    parent = out.resolve().parent
-    parent.mkdir(parents=True, exist_ok=True)
-    tmp = parent / f".{out.name}.tmp-{uuid.uuid4().hex[:8]}"
-    old = None
-    try:
-        tmp.mkdir()
+    with atomic_dir(out) as tmp:
         for file, text in csvs.items():
             (tmp / file).write_text(text)
         if copy_sequence:
@@ -765,19 +760,4 @@ def import_plus(config: str | os.PathLike | Config, sequence: str | os.PathLike 
         (tmp / SUMMARY_FILE).write_text(yaml.safe_dump(record, sort_keys=False))
         (tmp / "dataset.yaml").write_text(yaml.safe_dump(doc, sort_keys=False, width=100,
                                                              default_flow_style=None))
-        if out.is_dir():
-            if any(out.iterdir()):
-                old = parent / f".{out.name}.old-{uuid.uuid4().hex[:8]}"
-                os.replace(out, old)
-            else:
-                out.rmdir()
-        os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        if old is not None and not out.exists():
-            os.replace(old, out)
-            old = None
-        raise
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
     return out
