@@ -342,12 +342,16 @@ class Problem:
             R, t = compose(steps[k][0], steps[k][1], R, t)
         return R, t, maps
 
-    def evaluate(self, values: dict, want_jacobian: bool = True):
+    def evaluate(self, values: dict, want_jacobian: bool = True, want_parameters: bool = True):
         """Raw (unwhitened) residuals r (M,), J w.r.t. the variables (M, P) and w.r.t. the
-        stream noise (M, 6 * n_streams), and the per-row validity mask."""
+        stream noise (M, 6 * n_streams), and the per-row validity mask.
+
+        ``want_parameters=False`` (with ``want_jacobian``) leaves J at zero and computes only
+        the stream-noise Jacobian that the whitening needs: what an error-only evaluation
+        (LM's trial steps) costs."""
         M = self.n_residuals
         r = np.zeros(M)
-        J = np.zeros((M, self.n_params))
+        J = np.zeros((M, self.n_params if want_parameters else 0))
         Jd = np.zeros((M, POSE_DOF * len(self.graph.streams)))
         valid = np.ones(M, bool)
         for grp in self.groups:
@@ -361,8 +365,10 @@ class Problem:
             if not want_jacobian:
                 continue
             for (i, _), Mk in zip(grp.chain, maps):
-                Jk = (Jp @ Mk[grp.uidx]).reshape(-1, POSE_DOF)
                 e = self.graph.edge(i)
+                if not want_parameters and e.kind != "stream":
+                    continue
+                Jk = (Jp @ Mk[grp.uidx]).reshape(-1, POSE_DOF)
                 if e.kind == "unknown":
                     J[sl, self.var_cols[self.pose_var_of_edge[i].name]] += Jk
                 elif e.kind == "per_sample":  # each row into the columns of its own time
@@ -374,7 +380,7 @@ class Problem:
                 elif e.kind == "stream":
                     c = self.stream_col[i]
                     Jd[sl, c : c + POSE_DOF] += Jk  # sign irrelevant: enters as J Sigma J^T
-            for name, Jx in extra.items():
+            for name, Jx in extra.items() if want_parameters else ():
                 J[sl, self.var_cols[name]] += Jx.reshape(-1, self.variables[name].dim)
         return r, J, Jd, valid
 
@@ -417,7 +423,8 @@ class Problem:
         return res, Jp, ok, {n: J for n, J in extra.items() if n in self.variables}
 
     def whiten(self, r, J, Jd):
-        """Whiten per noise block: L_b^-1 r_b, L_b^-1 J_b with L_b L_b^T = Sigma_b."""
+        """Whiten per noise block: L_b^-1 r_b, L_b^-1 J_b with L_b L_b^T = Sigma_b (J may have
+        no columns: an error-only evaluation)."""
         rw = np.empty_like(r)
         Jw = np.empty_like(J)
         var = self.sigma_meas**2
@@ -460,7 +467,7 @@ class Problem:
 
     def residual_std(self, values):
         """Marginal std of each raw residual (measurement and stream noise), for reporting."""
-        r, J, Jd, _ = self.evaluate(values)
+        r, J, Jd, _ = self.evaluate(values, want_parameters=False)
         var = self.sigma_meas**2 + np.einsum("ik,k,ik->i", Jd, self.sigma_delta_sq, Jd)
         return r, np.sqrt(var)
 
@@ -506,7 +513,9 @@ def make_factor(problem: Problem) -> gtsam.CustomFactor:
 
     def error_func(this, values, H):
         x = read_values(problem, values)
-        r, J, Jd, _ = problem.evaluate(x, want_jacobian=True)
+        # error-only calls (LM's trial steps) need the stream-noise Jacobian for the
+        # whitening but not the parameter Jacobian: about half the cost
+        r, J, Jd, _ = problem.evaluate(x, want_jacobian=True, want_parameters=H is not None)
         rw, Jw = problem.whiten(r, J, Jd)
         if H is not None:
             for k, c in enumerate(cols):

@@ -167,8 +167,8 @@ def robust_kernels_weights(z, m_of, kernel):
 def residual_statistics(problem: Problem, values: dict):
     """Per observation: count, RMS in its own units, whitened RMS, down-weighted and outlier
     rows; the outliers themselves; and the total (weighted) chi^2."""
-    r, J, Jd, valid = problem.evaluate(values)
-    rw, _ = problem.whiten(r, J[:, :0], Jd)
+    r, J, Jd, valid = problem.evaluate(values, want_parameters=False)
+    rw, _ = problem.whiten(r, J, Jd)
     _, std = problem.residual_std(values)
     chi2_value = float(rw @ rw)
     stats: dict = {}
