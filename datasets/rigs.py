@@ -337,11 +337,16 @@ def rig_zphantom_tracked(rng, seed, n=160):
     return w
 
 
-def rig_robotic_us(rng, seed, n=160, n_robot=30):
+def rig_robotic_us(rng, seed, n=160, n_robot=30, camera=False, n_camera=20):
     """Seed 002's whole cell in one graph: a KUKA holds the tracked probe; the tracker in the
     robot base (T_base_tracker), the marker on the flange, the image in the marker and the pixel
     spacing are all unknown. The robot first visits n_robot rotated poses (the tracker-to-robot
-    step), then sweeps the Z phantom."""
+    step), then sweeps the Z phantom.
+
+    ``camera``: the flange also carries a camera (unknown hand-eye and intrinsics) that sees a
+    checkerboard in the base (unknown pose) from ``n_camera`` further robot poses after the
+    sweep: the Z-phantom + checkerboard joint graph of the benchmark. Drawn from a random
+    stream of its own, so the rest of the data is the same as without it."""
     w = RigWriter("robotic_us", seed, rng)
     R_mi, p_mi = _probe_image_offset(rng, 120.0)
     sweep = _zphantom_sweep(rng, n, R_mi, p_mi)
@@ -361,7 +366,14 @@ def rig_robotic_us(rng, seed, n=160, n_robot=30):
     t_bf = np.concatenate([t_bf_r, t_bf_s])
     R_tm_r, t_tm_r = compose(*inverse(R_bt, p_bt), *compose(R_bf_r, t_bf_r, R_fm, p_fm))
     t_all = np.concatenate([t_r, sweep["t"] + t_offset])
-    w.stream("base", "flange", "robot.csv", t_all, R_bf, t_bf, ROBOT_SIGMA)
+    t_robot = t_all
+    if camera:
+        rng_cam = np.random.default_rng([seed, 2])
+        t_cam = t_all[-1] + 10.0 + np.arange(n_camera) * 1.0
+        R_bf_c, t_bf_c = _camera_part(w, rng_cam, t_cam, n_camera)
+        R_bf, t_bf = np.concatenate([R_bf, R_bf_c]), np.concatenate([t_bf, t_bf_c])
+        t_robot = np.concatenate([t_all, t_cam])
+    w.stream("base", "flange", "robot.csv", t_robot, R_bf, t_bf, ROBOT_SIGMA)
     w.stream("tracker", "probe_marker", "tracker_probe.csv", t_all,
              np.concatenate([R_tm_r, sweep["R_tm"]]), np.concatenate([t_tm_r, sweep["t_tm"]]),
              TRACKER_SIGMA)
@@ -458,6 +470,27 @@ def _hand_camera(rng):
 def _board_target(w: RigWriter):
     w.targets["board"] = {"kind": "checkerboard", "frame": "board", "rows": BOARD["rows"],
                           "cols": BOARD["cols"], "square": BOARD["square_mm"]}
+
+
+def _camera_part(w: RigWriter, rng, t, n):
+    """A flange camera (unknown hand-eye and intrinsics) seeing a board fixed in the base
+    (unknown pose) at times ``t``; returns the robot poses T_base_flange it needs."""
+    K = _camera_intrinsics(rng)
+    pts = _board_points(BOARD["rows"], BOARD["cols"], BOARD["square_mm"] * MM)
+    R_bb = Rotation.from_euler("xyz", [180, 0, rng.uniform(-30, 30)], degrees=True).as_matrix()
+    p_bb = np.array([0.6, -0.4, 0.0]) + rng.normal(size=3) * 0.02
+    R_fc, p_fc = _hand_camera(rng)
+    R_bc, t_bc, uv = _camera_views(rng, n, R_bb, p_bb, K, pts)
+    w.unknown("flange", "camera", R_fc, p_fc)
+    w.unknown("base", "board", R_bb, p_bb)
+    w.sensors["cam"] = {"kind": "camera", "frame": "camera", "model": "opencv5",
+                        "intrinsics": "unknown", "image_size": list(CAMERA_SIZE)}
+    w.truth["intrinsics"]["cam"] = {k: (float(v) if k != "dist" else [float(x) for x in v])
+                                    for k, v in K.items()}
+    _board_target(w)
+    w.observation({"sensor": "cam", "target": "board", "sigma_px": CORNER_SIGMA_PX},
+                  "corners.csv", ["t", "corner", "u", "v"], _corner_rows(t, uv, rng))
+    return compose(R_bc, t_bc, *inverse(R_fc, p_fc))
 
 
 def rig_handeye(rng, seed, n=20, motion="free"):
