@@ -68,6 +68,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="detection noise written with the observation (px, default 1)")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
 
+    from . import bench
+    bench.add_parser(sub)
+
     d = sub.add_parser("demo", help="calibrate the bundled default dataset")
     d.add_argument("--out", type=Path, default=Path("factorcal-demo"),
                    help="output directory (default ./factorcal-demo)")
@@ -112,6 +115,10 @@ def main(argv=None) -> int:
                 print(f"  rejected ({reason}): {count}")
             print(f"observations: {args.dataset / summary['file']}")
             return 0
+        if args.command == "bench":
+            from . import bench
+
+            return bench.run(args)
         if args.command == "demo":
             from factorcal.datasets import default_dataset
 

@@ -1,0 +1,606 @@
+"""``factorcal bench``: accuracy against every baseline and the Cramér-Rao bound, real data, and
+speed, side by side in one run (Markdown tables on stdout, everything in ``bench.json``).
+
+Accuracy: every rig is simulated for a range of seeds; factorcal's joint solve and each baseline
+run on the same files. Beside them the Cramér-Rao bound of the rig's noise: the marginal
+covariance of the graph linearised at the TRUE values with unit weights (the Fisher information
+of the stated Gaussian noise; nuisance unknowns that truth.yaml does not carry, such as a
+per-view board pose, stay at the joint estimate). Efficiency = trace(CRLB) / MSE per unknown.
+
+Targets (printed, never asserted in tests): joint RMS error <= 1.1 x sqrt(trace CRLB); >= 3x
+lower than the best baseline where one exists; mean NEES inside its 99 % chi-square band;
+detection <= 2 ms/frame; a 3,000-frame joint solve with marginals <= 1 s; growth from 300 to
+3,000 frames <= 12x.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import tempfile
+import time
+from pathlib import Path
+
+import gtsam
+import numpy as np
+import yaml
+
+from factorcal.datasets.rigs import RIGS, simulate
+
+from .dataset import load_dataset
+from .engine import make_factor, write_values
+from .files import write_atomic
+from .montecarlo import MM, nees, nees_band, variable_error
+from .solve import calibrate
+
+#: the real recordings (shared/data beside the checkout); FACTORCAL_DATA overrides
+DATA = Path(os.environ.get("FACTORCAL_DATA",
+                           Path(__file__).resolve().parents[2] / "shared" / "data"))
+TARGET_CRLB_RATIO = 1.1
+TARGET_BASELINE_RATIO = 3.0
+TARGET_DETECTION_MS = 2.0
+TARGET_SOLVE_3000_S = 1.0
+TARGET_GROWTH = 12.0
+#: rigs of the accuracy table (seed 002's phantoms and cell, seed 004's BXp and hand-eye,
+#: seed 003's dual robot and pointer touch, seed 002's tracker-robot AX = YB)
+ACCURACY_RIGS = ("zphantom_tracked", "crosswire_tracked", "sphere_tracked", "bxp", "handeye",
+                 "dual_robot", "tracker_robot", "pointer_touch", "robotic_us",
+                 "dual_robot_depth")
+SCALING_FRAMES = (300, 1000, 3000, 10000)
+
+
+# --- accuracy ------------------------------------------------------------------------------------
+
+
+def truth_values(solution, truth: dict) -> dict:
+    """The joint estimate with every variable that truth.yaml carries replaced by its truth
+    (SI): the linearisation point of the Cramér-Rao bound."""
+    out = dict(solution.values)
+    for v in solution.problem.variables.values():
+        if v.kind == "pose_sample":
+            continue
+        e = variable_error(solution, v, truth) if _in_truth(v, truth) else None
+        if e is None:
+            continue
+        x = solution.values[v.name]
+        if v.kind == "pose":
+            T = gtsam.Pose3(gtsam.Rot3(x[0]), x[1]).compose(gtsam.Pose3.Expmap(e))
+            out[v.name] = (T.rotation().matrix(), T.translation())
+        else:
+            out[v.name] = x + e
+    return out
+
+
+def _in_truth(v, truth) -> bool:
+    section = {"pose": "transforms", "spacing": "pixel_spacing", "point": "points",
+               "intrinsics": "intrinsics"}.get(v.kind)
+    key = v.name if v.kind == "pose" else v.ref
+    return bool(section) and key in (truth.get(section) or {})
+
+
+def crlb(solution, truth: dict) -> dict:
+    """Cramér-Rao bound per variable (GTSAM tangent order, SI): the marginal covariance at the
+    true values, no robust weights."""
+    problem = solution.problem
+    saved = problem.weights
+    problem.weights = np.ones_like(saved)
+    try:
+        graph = gtsam.NonlinearFactorGraph()
+        graph.add(make_factor(problem))
+        marginals = gtsam.Marginals(graph, write_values(problem, truth_values(solution, truth)))
+        return {v.name: marginals.marginalCovariance(v.key)
+                for v in problem.variables.values() if v.kind != "pose_sample"}
+    finally:
+        problem.weights = saved
+
+
+def baseline_methods(rig: str) -> dict:
+    """method name -> fn(dataset) -> {variable name: estimate (SI; poses as (R, t))}."""
+    out = {}
+    if rig == "handeye":
+        from .baselines import hand_eye_baselines
+        for name in ("Tsai", "Park", "Horaud", "Andreff", "Daniilidis", "Shah", "Li"):
+            out[f"OpenCV {name}"] = (lambda ds, n=name: {"T_flange_camera": hand_eye_baselines(ds)[n]})
+    try:
+        from . import baselines_us
+    except ImportError:
+        return out
+    for name, fn in getattr(baselines_us, "BASELINES", {}).get(rig, {}).items():
+        out[name] = fn
+    return out
+
+
+def _pose_error(est, truth_doc) -> np.ndarray:
+    M = np.asarray(truth_doc["matrix"], float)
+    M[:3, 3] *= MM
+    R, t = est if isinstance(est, tuple) else (np.asarray(est)[:3, :3], np.asarray(est)[:3, 3])
+    T = gtsam.Pose3(gtsam.Rot3(np.asarray(R)), np.asarray(t, float).reshape(3))
+    return gtsam.Pose3.Logmap(T.between(gtsam.Pose3(M)))
+
+
+def accuracy(rig: str, seeds, workdir: Path, progress=None) -> dict:
+    """Per unknown pose of the rig: joint and baseline RMS errors, CRLB, efficiency, NEES."""
+    per: dict = {}
+    methods = baseline_methods(rig)
+    for seed in seeds:
+        d = Path(workdir) / f"{rig}_{seed}"
+        simulate(rig, d, seed=seed)
+        truth = yaml.safe_load((d / "truth.yaml").read_text())
+        ds = load_dataset(d)
+        sol = calibrate(ds)
+        bound = crlb(sol, truth)
+        for v in sol.problem.variables.values():
+            if v.kind != "pose" or v.name not in truth["transforms"]:
+                continue
+            row = per.setdefault(v.name, {"err": {}, "crlb": [], "nees": []})
+            row["err"].setdefault("factorcal joint", []).append(variable_error(sol, v, truth))
+            row["crlb"].append(np.diag(bound[v.name]))
+            row["nees"].append(nees(sol, v, truth))
+        for name, fn in methods.items():
+            try:
+                found = fn(load_dataset(d))
+            except Exception as err:  # a baseline that fails on a seed is a finding, not a crash
+                found = {}
+                per.setdefault("_failures", []).append(f"{name} seed {seed}: {err}")
+            for var, est in found.items():
+                if var in per and var in truth["transforms"]:
+                    per[var]["err"].setdefault(name, []).append(
+                        _pose_error(est, truth["transforms"][var]))
+        if progress:
+            progress.update(1)
+    failures = per.pop("_failures", [])
+    out = {}
+    n = len(list(seeds))
+    for var, row in per.items():
+        c = np.mean(row["crlb"], axis=0)
+        crlb_t, crlb_r = np.sqrt(c[3:].sum()) / MM, np.degrees(np.sqrt(c[:3].sum()))
+        methods_out = {}
+        for name, errs in row["err"].items():
+            e = np.asarray(errs)
+            methods_out[name] = {
+                "runs": len(e),
+                "rms_translation_mm": float(np.sqrt(np.mean(np.sum(e[:, 3:] ** 2, 1))) / MM),
+                "rms_rotation_deg": float(np.degrees(np.sqrt(np.mean(np.sum(e[:, :3] ** 2, 1))))),
+            }
+        j = methods_out["factorcal joint"]
+        lo, hi = nees_band(6, n)
+        out[var] = {
+            "methods": methods_out,
+            "crlb_translation_mm": float(crlb_t), "crlb_rotation_deg": float(crlb_r),
+            "efficiency_translation": float((crlb_t / j["rms_translation_mm"]) ** 2),
+            "efficiency_rotation": float((crlb_r / j["rms_rotation_deg"]) ** 2),
+            "nees_mean": float(np.mean(row["nees"])), "nees_band": [float(lo), float(hi)],
+        }
+    return {"seeds": n, "unknowns": out, "failures": failures}
+
+
+def accuracy_tables(results: dict) -> list[str]:
+    lines = ["## Accuracy (Monte Carlo, same data for every method)", "",
+             "| rig | unknown | method | RMS translation | RMS rotation | ratio to joint "
+             "(trans, rot) |", "|---|---|---|---|---|---|"]
+    for rig, res in results.items():
+        for var, u in res["unknowns"].items():
+            j = u["methods"]["factorcal joint"]
+            for name, m in u["methods"].items():
+                rt = m["rms_translation_mm"] / j["rms_translation_mm"]
+                rr = m["rms_rotation_deg"] / j["rms_rotation_deg"]
+                lines.append(f"| {rig} | {var} | {name} | {m['rms_translation_mm']:.3f} mm | "
+                             f"{m['rms_rotation_deg']:.3f} deg | {rt:.2f}, {rr:.2f} |")
+    lines += ["", "Joint RMS / sqrt(trace CRLB): 1 is the bound; a Monte Carlo RMS over n seeds "
+              "of a 3-dof error is itself uncertain by about 1/sqrt(6 n) (16 seeds: 10 %).",
+              "", "| rig | unknown | seeds | joint RMS / sqrt(tr CRLB) (trans, rot) | "
+              "efficiency CRLB/MSE (trans, rot) | mean NEES [99 % band] | best baseline / "
+              "joint (trans, rot) |", "|---|---|---|---|---|---|---|"]
+    for rig, res in results.items():
+        for var, u in res["unknowns"].items():
+            j = u["methods"]["factorcal joint"]
+            q_t = j["rms_translation_mm"] / u["crlb_translation_mm"]
+            q_r = j["rms_rotation_deg"] / u["crlb_rotation_deg"]
+            lo, hi = u["nees_band"]
+            base = [m for n, m in u["methods"].items() if n != "factorcal joint"]
+            if base:
+                bt = min(m["rms_translation_mm"] for m in base) / j["rms_translation_mm"]
+                br = min(m["rms_rotation_deg"] for m in base) / j["rms_rotation_deg"]
+                btxt = f"{bt:.2f}, {br:.2f}"
+            else:
+                btxt = "no baseline"
+            lines.append(f"| {rig} | {var} | {res['seeds']} | {q_t:.2f}, {q_r:.2f} | "
+                         f"{u['efficiency_translation']:.2f}, {u['efficiency_rotation']:.2f} | "
+                         f"{u['nees_mean']:.2f} [{lo:.2f}, {hi:.2f}] | {btxt} |")
+        for f in res["failures"]:
+            lines.append(f"\nbaseline failure: {f}")
+    return lines
+
+
+def accuracy_targets(results: dict) -> list[dict]:
+    out = []
+    for rig, res in results.items():
+        for var, u in res["unknowns"].items():
+            j = u["methods"]["factorcal joint"]
+            q = max(j["rms_translation_mm"] / u["crlb_translation_mm"],
+                    j["rms_rotation_deg"] / u["crlb_rotation_deg"])
+            out.append(_target(f"{rig} {var}: joint RMS <= {TARGET_CRLB_RATIO} x CRLB",
+                               q, f"{q:.2f} x", q <= TARGET_CRLB_RATIO))
+            lo, hi = u["nees_band"]
+            out.append(_target(f"{rig} {var}: mean NEES inside its 99 % band", u["nees_mean"],
+                               f"{u['nees_mean']:.2f} in [{lo:.2f}, {hi:.2f}]",
+                               lo <= u["nees_mean"] <= hi))
+            base = [m for n, m in u["methods"].items() if n != "factorcal joint"]
+            if base:
+                ratio = min(min(m["rms_translation_mm"] for m in base) / j["rms_translation_mm"],
+                            min(m["rms_rotation_deg"] for m in base) / j["rms_rotation_deg"])
+                out.append(_target(f"{rig} {var}: >= {TARGET_BASELINE_RATIO} x lower than the "
+                                   "best baseline (worse of translation, rotation)", ratio,
+                                   f"{ratio:.2f} x", ratio >= TARGET_BASELINE_RATIO))
+    return out
+
+
+def _target(name, value, shown, holds) -> dict:
+    return {"target": name, "value": float(value), "shown": shown, "holds": bool(holds)}
+
+
+# --- real data -----------------------------------------------------------------------------------
+
+
+def opencv_chessboard(workdir: Path) -> dict | None:
+    """factorcal on OpenCV's left*.jpg against cv2.calibrateCamera on the same corners and
+    OpenCV's shipped result; held-out RMS of the last 3 views (PnP with the intrinsics)."""
+    import cv2
+
+    from .detect_board import chessboard_dataset
+
+    images = DATA / "opencv_left_chessboard"
+    if not (images / "left_intrinsics.yml").is_file():
+        return None
+    ds_dir = Path(workdir) / "left"
+    chessboard_dataset(images, 6, 9, 25.0, ds_dir)
+    ds = load_dataset(ds_dir)
+    obs = ds.observations[0]
+    board = ds.targets["board"].board_points()
+    times = np.unique(obs.t)
+    held, train = times[-3:], times[:-3]
+
+    def views(ts):
+        return ([board[obs.corner[obs.t == t]].astype(np.float32) for t in ts],
+                [obs.uv[obs.t == t].astype(np.float32).reshape(-1, 1, 2) for t in ts])
+
+    def held_rms(K, dist):
+        errs = []
+        for t in held:
+            sel = obs.t == t
+            _, rv, tv = cv2.solvePnP(board[obs.corner[sel]], obs.uv[sel], K, dist)
+            uv, _ = cv2.projectPoints(board[obs.corner[sel]], rv, tv, K, dist)
+            errs.append(np.linalg.norm(uv.reshape(-1, 2) - obs.uv[sel], axis=1))
+        return float(np.sqrt(np.mean(np.concatenate(errs) ** 2)))
+
+    obj, img = views(times)
+    rms_cv, K_cv, d_cv, _, _, std_cv, _, _ = cv2.calibrateCameraExtended(
+        obj, img, (640, 480), None, None)
+    obj_t, img_t = views(train)
+    _, K_cv_t, d_cv_t, _, _ = cv2.calibrateCamera(obj_t, img_t, (640, 480), None, None)
+    fs = cv2.FileStorage(str(images / "left_intrinsics.yml"), cv2.FILE_STORAGE_READ)
+    K_ship = fs.getNode("camera_matrix").mat()
+    out = {"opencv calibrateCamera": {
+        "fx": K_cv[0, 0], "fy": K_cv[1, 1], "cx": K_cv[0, 2], "cy": K_cv[1, 2],
+        "std": [float(x) for x in np.ravel(std_cv)[:4]], "rms_px": rms_cv,
+        "held_out_rms_px": held_rms(K_cv_t, d_cv_t)},
+        "opencv shipped left_intrinsics.yml": {"fx": K_ship[0, 0], "fy": K_ship[1, 1],
+                                               "cx": K_ship[0, 2], "cy": K_ship[1, 2]}}
+    lines = (ds_dir / "corners.csv").read_text().splitlines()
+    train_dir = Path(workdir) / "left_train"
+    train_dir.mkdir(exist_ok=True)
+    (train_dir / "dataset.yaml").write_text((ds_dir / "dataset.yaml").read_text())
+    (train_dir / "corners.csv").write_text("\n".join(
+        [lines[0]] + [ln for ln in lines[1:] if float(ln.split(",")[0]) not in held]) + "\n")
+    for robust in ("trim", "none"):
+        sol = calibrate(ds_dir, robust=robust)
+        x = sol.values["intrinsics/cam"]
+        std = np.sqrt(np.diag(sol.covariance["intrinsics/cam"]))
+        xt = calibrate(train_dir, robust=robust).values["intrinsics/cam"]
+        Kt = np.array([[xt[0], 0, xt[2]], [0, xt[1], xt[3]], [0, 0, 1.0]])
+        out[f"factorcal ({robust})"] = {
+            "fx": x[0], "fy": x[1], "cx": x[2], "cy": x[3], "std": [float(s) for s in std[:4]],
+            "rms_px": sol.residuals["cam/board"]["rms_px"], "held_out_rms_px": held_rms(Kt, xt[4:])}
+    return {k: {kk: (float(vv) if np.isscalar(vv) else vv) for kk, vv in v.items()}
+            for k, v in out.items()}
+
+
+def chessboard_table(res: dict | None) -> list[str]:
+    if res is None:
+        return ["## OpenCV chessboard images: not found under shared/data"]
+    lines = ["## OpenCV left*.jpg (13 views, 9x6, 25 mm): intrinsics", "",
+             "| method | fx | fy | cx | cy | RMS px | held-out RMS px (last 3 views) |",
+             "|---|---|---|---|---|---|---|"]
+    for name, r in res.items():
+        sd = r.get("std")
+        cells = [f"{r[k]:.2f}" + (f" ± {sd[i]:.2f}" if sd else "")
+                 for i, k in enumerate(("fx", "fy", "cx", "cy"))]
+        rms = f"{r['rms_px']:.3f}" if "rms_px" in r else "0.39 (shipped)"
+        held = f"{r['held_out_rms_px']:.3f}" if "held_out_rms_px" in r else ""
+        lines.append(f"| {name} | {' | '.join(cells)} | {rms} | {held} |")
+    return lines
+
+
+def plus_recordings(workdir: Path) -> dict | None:
+    """factorcal on PLUS's fCal recordings from its own segmentation: calibrate on the even
+    frames, validate on the odd (held-out) ones, beside PLUS's published figures."""
+    from .detect_wires import write_observations
+    from .plus import import_plus
+
+    base = DATA / "plus_fcal_nwire"
+    pairs = {"1.2": ("fCal_Test_Calibration_3NWires.igs.mha",
+                     "PlusDeviceSet_fCal_Sim_SpatialCalibration_1.2.xml", (1.155, 0.520)),
+             "2.0": ("fCal_Test_Calibration_3NWires_fCal2.0.igs.mha",
+                     "PlusDeviceSet_fCal_Sim_SpatialCalibration_2.0.xml", (0.479, 0.227))}
+    if not all((base / s).is_file() for s, _, _ in pairs.values()):
+        return None
+    try:
+        from .validate import validate
+    except ImportError:
+        validate = None
+    out = {}
+    for version, (seq, cfg, published) in pairs.items():
+        d = Path(workdir) / f"plus_{version}"
+        import_plus(base / cfg, base / seq, d)
+        summary = write_observations(d, progress=False)
+        train, held = _split_frames(d, Path(workdir) / f"plus_{version}_train",
+                                    Path(workdir) / f"plus_{version}_held")
+        sol = calibrate(train)
+        row = {"frames": summary["usable"], "segmented": summary["found"],
+               "segmentation_ms_per_frame": summary["ms_per_frame"],
+               "plus_published_calibration_frames_mm": list(published),
+               "residual_rms": {k: v.get("rms_mm", v.get("rms")) for k, v in
+                                sol.residuals.items()},
+               "std_T_probe_image": _std_of(sol)}
+        if validate is not None:
+            res_dir = Path(workdir) / f"plus_{version}_result"
+            from .result import write_result
+            write_result(sol, res_dir)
+            row["held_out"] = _jsonable(validate(res_dir, held))
+        out[version] = row
+    return out
+
+
+def _std_of(sol) -> dict:
+    out = {}
+    for name, C in sol.covariance.items():
+        if name.startswith("T_"):
+            sd = np.sqrt(np.diag(C))
+            out[name] = {"translation_mm": [float(x) / MM for x in sd[3:]],
+                         "rotation_deg": [float(np.degrees(x)) for x in sd[:3]]}
+        elif name.startswith("pixel_spacing"):
+            out[name] = [float(x) / MM for x in np.sqrt(np.diag(C))]
+    return out
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, (np.floating, np.integer)):
+        return x.item()
+    return x
+
+
+def _split_frames(ds_dir: Path, train_dir: Path, held_dir: Path):
+    """Copy a dataset twice: observations of even frames (train), of odd frames (held out)."""
+    import shutil
+    doc = yaml.safe_load((ds_dir / "dataset.yaml").read_text())
+    for out, parity in ((train_dir, 0), (held_dir, 1)):
+        if out.exists():
+            shutil.rmtree(out)
+        shutil.copytree(ds_dir, out)
+        for o in doc["observations"]:
+            lines = (ds_dir / o["file"]).read_text().splitlines()
+            times = sorted({ln.split(",")[0] for ln in lines[1:]}, key=float)
+            keep = {t for k, t in enumerate(times) if k % 2 == parity}
+            (out / o["file"]).write_text("\n".join(
+                [lines[0]] + [ln for ln in lines[1:] if ln.split(",")[0] in keep]) + "\n")
+    return train_dir, held_dir
+
+
+def plus_table(res: dict | None) -> list[str]:
+    if res is None:
+        return ["## PLUS recordings: not found under shared/data"]
+    lines = ["## PLUS fCal recordings: factorcal's own segmentation, even frames calibrate, "
+             "odd frames held out", "",
+             "| phantom | segmented | segmentation ms/frame | residual RMS (calibration) | "
+             "sigma T_probe_image (trans mm, rot deg) | held-out 3-D middle-wire error | "
+             "PLUS published (calibration frames) |", "|---|---|---|---|---|---|---|"]
+    for v, r in res.items():
+        std = next(iter(r["std_T_probe_image"].values()), {})
+        sd = (f"{np.linalg.norm(std['translation_mm']):.3f} / "
+              f"{np.linalg.norm(std['rotation_deg']):.3f}") if std else ""
+        held = r.get("held_out", {})
+        held_txt = _held_text(held)
+        resid = ", ".join(f"{k} {1e3 * x:.3f} mm" if x is not None and x < 1 else f"{k} {x}"
+                          for k, x in r["residual_rms"].items())
+        p = r["plus_published_calibration_frames_mm"]
+        lines.append(f"| fCal {v} | {r['segmented']}/{r['frames']} | "
+                     f"{r['segmentation_ms_per_frame']:.1f} | {resid} | {sd} | {held_txt} | "
+                     f"{p[0]:.3f} ± {p[1]:.3f} mm |")
+    return lines
+
+
+def _held_text(held: dict) -> str:
+    metrics = held.get("metrics", held)
+    for key, m in metrics.items() if isinstance(metrics, dict) else ():
+        if "3d" in key.lower() or "reprojection" in key.lower():
+            if isinstance(m, dict) and "mean" in m:
+                return f"{m['mean']:.3f} ± {m.get('std', float('nan')):.3f} {m.get('unit', 'mm')}"
+            if isinstance(m, dict) and "value" in m:
+                return f"{m['value']:.3f} {m.get('unit', '')}"
+    return "(validate not available)" if not held else "see bench.json"
+
+
+# --- speed ---------------------------------------------------------------------------------------
+
+
+def scaling(frames, repeats: int, workdir: Path) -> list[dict]:
+    """Solve + marginals (load, initialise, robust LM, marginals) of the Z-phantom +
+    checkerboard joint graph (rig robotic_us with its flange camera) at each frame count."""
+    out = []
+    for n in frames:
+        d = Path(workdir) / f"scale_{n}"
+        simulate("robotic_us", d, seed=0, n=n, camera=True)
+        ds = load_dataset(d)
+        secs, sol = [], None
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            sol = calibrate(ds)
+            secs.append(time.perf_counter() - t0)
+        out.append({"frames": n, "residuals": sol.problem.n_residuals,
+                    "variables": len(sol.problem.variables), "seconds": float(np.median(secs)),
+                    "iterations": sol.iterations})
+    return out
+
+
+def scaling_table(rows: list[dict]) -> list[str]:
+    lines = ["## Speed: solve + marginals, Z phantom + checkerboard joint graph "
+             "(robotic_us with a flange camera: 5 poses, spacing, intrinsics)", "",
+             "| frames | residuals | median seconds | LM iterations (all IRLS rounds) |",
+             "|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['frames']} | {r['residuals']} | {r['seconds']:.2f} | "
+                     f"{r['iterations']} |")
+    return lines
+
+
+def detection_speed(workdir: Path) -> list[dict]:
+    """Detection ms/frame per phantom: PLUS's real N-wire frames (820x616), and 640x480
+    rendered frames of each phantom when the renderer is present."""
+    rows = []
+    seq_path = DATA / "plus_fcal_nwire" / "fCal_Test_Calibration_3NWires_fCal2.0.igs.mha"
+    if seq_path.is_file():
+        from .detect_wires import detect_frame
+        from .plus import read_sequence
+        seq = read_sequence(seq_path)
+        imgs = [seq.images[k] for k in range(min(len(seq), 60))]
+        rows.append(_time_frames("N-wire (PLUS fCal 2.0, real)", imgs, detect_frame))
+    try:
+        from factorcal.datasets import bmode
+        from . import detect_us
+    except ImportError:
+        return rows
+    rng = np.random.default_rng(0)
+    pts = [(rng.uniform(200, 440), rng.uniform(150, 350)) for _ in range(30)]
+    rows.append(_time_frames("cross-wire (rendered 640x480)",
+                             [bmode.render_frame(points_px=[p], rng=rng) for p in pts],
+                             detect_us.detect_crosswire))
+    circ = [(u, v, rng.uniform(40, 120)) for u, v in pts]
+    rows.append(_time_frames("sphere (rendered 640x480)",
+                             [bmode.render_frame(circles_px=[c], rng=rng) for c in circ],
+                             detect_us.detect_sphere))
+    return rows
+
+
+def _time_frames(name, images, fn) -> dict:
+    fn(images[0])  # warm-up (imports, OpenCV's first-call allocations)
+    per = []
+    found = 0
+    for img in images:
+        t0 = time.perf_counter()
+        r = fn(img)
+        per.append(time.perf_counter() - t0)
+        found += bool(getattr(r, "ok", r is not None))
+    return {"phantom": name, "frames": len(images), "found": found,
+            "ms_per_frame": float(np.median(per) * 1e3), "shape": list(images[0].shape)}
+
+
+def detection_table(rows) -> list[str]:
+    lines = ["## Speed: detection (median ms/frame, one core, OpenCV CPU)", "",
+             "| phantom | image | frames | found | ms/frame |", "|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['phantom']} | {r['shape'][1]}x{r['shape'][0]} | {r['frames']} | "
+                     f"{r['found']} | {r['ms_per_frame']:.2f} |")
+    return lines
+
+
+def speed_targets(scale_rows, det_rows) -> list[dict]:
+    out = []
+    by_n = {r["frames"]: r["seconds"] for r in scale_rows}
+    if 3000 in by_n:
+        out.append(_target(f"3,000-frame joint solve with marginals <= {TARGET_SOLVE_3000_S} s",
+                           by_n[3000], f"{by_n[3000]:.2f} s", by_n[3000] <= TARGET_SOLVE_3000_S))
+    if 300 in by_n and 3000 in by_n:
+        g = by_n[3000] / by_n[300]
+        out.append(_target(f"growth 300 -> 3,000 frames <= {TARGET_GROWTH} x", g, f"{g:.1f} x",
+                           g <= TARGET_GROWTH))
+    for r in det_rows:
+        out.append(_target(f"detection {r['phantom']} <= {TARGET_DETECTION_MS} ms/frame",
+                           r["ms_per_frame"], f"{r['ms_per_frame']:.2f} ms",
+                           r["ms_per_frame"] <= TARGET_DETECTION_MS))
+    return out
+
+
+def targets_table(targets) -> list[str]:
+    lines = ["## Targets", "", "| target | measured | holds |", "|---|---|---|"]
+    for t in targets:
+        lines.append(f"| {t['target']} | {t['shown']} | {'yes' if t['holds'] else 'MISSED'} |")
+    return lines
+
+
+# --- the command -----------------------------------------------------------------------------------
+
+
+def run_bench(quick: bool = False, out_dir: Path | None = None, rigs=None, seeds=None,
+              quiet: bool = False) -> dict:
+    from tqdm import tqdm
+
+    say = (lambda *a, **k: None) if quiet else print
+    rigs = [r for r in (rigs or ACCURACY_RIGS) if r in RIGS]
+    n_seeds = seeds or (3 if quick else 16)
+    frames = SCALING_FRAMES[:2] if quick else SCALING_FRAMES
+    report: dict = {"machine": {"platform": platform.platform(), "python":
+                                platform.python_version(), "processor": platform.processor()},
+                    "quick": quick, "seeds": n_seeds}
+    started = time.perf_counter()
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        with tqdm(total=len(rigs) * n_seeds, desc="accuracy", disable=quiet, leave=False) as bar:
+            acc = {rig: accuracy(rig, range(n_seeds), tmp, bar) for rig in rigs}
+        report["accuracy"] = acc
+        say("\n".join(accuracy_tables(acc)) + "\n", flush=True)
+        report["opencv_chessboard"] = opencv_chessboard(tmp)
+        say("\n".join(chessboard_table(report["opencv_chessboard"])) + "\n", flush=True)
+        report["plus"] = None if quick else plus_recordings(tmp)
+        if not quick:
+            say("\n".join(plus_table(report["plus"])) + "\n", flush=True)
+        report["detection"] = detection_speed(tmp)
+        say("\n".join(detection_table(report["detection"])) + "\n", flush=True)
+        report["scaling"] = scaling(frames, 1 if quick else 3, tmp)
+        say("\n".join(scaling_table(report["scaling"])) + "\n", flush=True)
+    report["targets"] = accuracy_targets(acc) + speed_targets(report["scaling"],
+                                                              report["detection"])
+    report["seconds"] = time.perf_counter() - started
+    say("\n".join(targets_table(report["targets"])))
+    say(f"\nbench took {report['seconds']:.0f} s")
+    if out_dir is not None:
+        write_atomic(Path(out_dir) / "bench.json",
+                     json.dumps(_jsonable(report), indent=1, default=float))
+    return report
+
+
+def add_parser(sub) -> None:
+    b = sub.add_parser("bench", help="accuracy against baselines and the Cramér-Rao bound, "
+                       "real data, speed: Markdown tables and bench.json")
+    b.add_argument("--quick", action="store_true", help="3 seeds, small graphs, no PLUS "
+                   "(under 2 minutes)")
+    b.add_argument("--out", type=Path, default=Path("factorcal-bench"),
+                   help="folder for bench.json (default ./factorcal-bench)")
+    b.add_argument("--rigs", help="comma-separated rigs (default: all of the accuracy table)")
+    b.add_argument("--seeds", type=int, help="seeds per rig (default 16, --quick 3)")
+    b.add_argument("--quiet", action="store_true", help="no tables, only bench.json")
+
+
+def run(args) -> int:
+    run_bench(args.quick, args.out, args.rigs.split(",") if args.rigs else None, args.seeds,
+              args.quiet)
+    if not args.quiet:
+        print(f"wrote {args.out / 'bench.json'}")
+    return 0
