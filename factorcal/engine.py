@@ -119,6 +119,9 @@ class Problem:
         #: Robust re-weighting: a row with weight w is treated as if its variance were 1/w
         #: times larger (IRLS by variance inflation, works inside correlated noise blocks).
         self.weights = np.ones(self.n_residuals)
+        #: Whitening held fixed (per block size: the inverse Cholesky factors), or None: then
+        #: every evaluation whitens with the noise at its own point (see freeze_whitening).
+        self.frozen_whitening: dict | None = None
 
     # --- variables ---------------------------------------------------------------------------
     def _add(self, name, kind, dim, ref):
@@ -342,17 +345,19 @@ class Problem:
             R, t = compose(steps[k][0], steps[k][1], R, t)
         return R, t, maps
 
-    def evaluate(self, values: dict, want_jacobian: bool = True, want_parameters: bool = True):
+    def evaluate(self, values: dict, want_jacobian: bool = True, want_parameters: bool = True,
+                 want_noise: bool = True):
         """Raw (unwhitened) residuals r (M,), J w.r.t. the variables (M, P) and w.r.t. the
         stream noise (M, 6 * n_streams), and the per-row validity mask.
 
         ``want_parameters=False`` (with ``want_jacobian``) leaves J at zero and computes only
         the stream-noise Jacobian that the whitening needs: what an error-only evaluation
-        (LM's trial steps) costs."""
+        (LM's trial steps) costs. ``want_noise=False`` leaves Jd at zero (a frozen whitening
+        does not need it)."""
         M = self.n_residuals
         r = np.zeros(M)
         J = np.zeros((M, self.n_params if want_parameters else 0))
-        Jd = np.zeros((M, POSE_DOF * len(self.graph.streams)))
+        Jd = np.zeros((M, POSE_DOF * len(self.graph.streams) if want_noise else 0))
         valid = np.ones(M, bool)
         for grp in self.groups:
             R, t, maps = self.chain_pose(grp, values)
@@ -366,7 +371,8 @@ class Problem:
                 continue
             for (i, _), Mk in zip(grp.chain, maps):
                 e = self.graph.edge(i)
-                if not want_parameters and e.kind != "stream":
+                if (not want_parameters and e.kind != "stream") or (
+                        not want_noise and e.kind == "stream"):
                     continue
                 Jk = (Jp @ Mk[grp.uidx]).reshape(-1, POSE_DOF)
                 if e.kind == "unknown":
@@ -422,11 +428,26 @@ class Problem:
         # keep only the Jacobians of quantities that are variables
         return res, Jp, ok, {n: J for n, J in extra.items() if n in self.variables}
 
-    def whiten(self, r, J, Jd):
-        """Whiten per noise block: L_b^-1 r_b, L_b^-1 J_b with L_b L_b^T = Sigma_b (J may have
-        no columns: an error-only evaluation)."""
-        rw = np.empty_like(r)
-        Jw = np.empty_like(J)
+    def freeze_whitening(self, values: dict | None) -> None:
+        """Hold the noise blocks' whitening at ``values`` (None: release it).
+
+        The block covariance Sigma_b(x) = diag(sigma^2 / w) + J_delta(x) Sigma_delta
+        J_delta(x)^T moves with the estimate, and the Jacobian the solver gets leaves out
+        d(L_b^-1)/dx. With the whitening free, LM therefore sees a cost whose slope its
+        Jacobian does not match and stalls short of the minimum where the stream noise is large
+        against the measurement noise (seen on weak scan plans: chi^2 at the truth lower than
+        at the stall). Held fixed, each LM run minimises a cost its Jacobian is exact for;
+        ``solve.calibrate`` then refreezes at the new estimate until the whitening stops
+        moving (a fixed point, the way IRLS treats the robust weights)."""
+        if values is None:
+            self.frozen_whitening = None
+            return
+        self.frozen_whitening = None
+        r, J, Jd, _ = self.evaluate(values, want_parameters=False)
+        self.frozen_whitening = {d: np.linalg.inv(L) for d, L in self._block_factors(Jd)}
+
+    def _block_factors(self, Jd):
+        """(block size, L (nb, d, d)) with L L^T = Sigma_b, robust weights included."""
         var = self.sigma_meas**2
         for d, idx in self.blocks.items():
             Jdb = Jd[idx]  # (nb, d, S6)
@@ -434,7 +455,22 @@ class Problem:
             S[:, np.arange(d), np.arange(d)] += var[idx]
             diag = S[:, np.arange(d), np.arange(d)]
             S[:, np.arange(d), np.arange(d)] = diag / np.maximum(self.weights[idx], MIN_WEIGHT)
-            L = _cholesky(S)
+            yield d, _cholesky(S)
+
+    def whiten(self, r, J, Jd):
+        """Whiten per noise block: L_b^-1 r_b, L_b^-1 J_b with L_b L_b^T = Sigma_b (J may have
+        no columns: an error-only evaluation); with the whitening frozen, Jd is not used."""
+        rw = np.empty_like(r)
+        Jw = np.empty_like(J)
+        if self.frozen_whitening is not None:
+            for d, idx in self.blocks.items():
+                Linv = self.frozen_whitening[d]
+                rw[idx] = np.einsum("bij,bj->bi", Linv, r[idx])
+                if J.shape[1]:
+                    Jw[idx] = Linv @ J[idx]
+            return rw, Jw
+        for d, L in self._block_factors(Jd):
+            idx = self.blocks[d]
             rhs = np.concatenate([r[idx][..., None], J[idx]], axis=2)
             sol = np.linalg.solve(L, rhs)
             rw[idx] = sol[..., 0]
@@ -515,7 +551,8 @@ def make_factor(problem: Problem) -> gtsam.CustomFactor:
         x = read_values(problem, values)
         # error-only calls (LM's trial steps) need the stream-noise Jacobian for the
         # whitening but not the parameter Jacobian: about half the cost
-        r, J, Jd, _ = problem.evaluate(x, want_jacobian=True, want_parameters=H is not None)
+        r, J, Jd, _ = problem.evaluate(x, want_jacobian=True, want_parameters=H is not None,
+                                       want_noise=problem.frozen_whitening is None)
         rw, Jw = problem.whiten(r, J, Jd)
         if H is not None:
             for k, c in enumerate(cols):

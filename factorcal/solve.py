@@ -23,6 +23,8 @@ LM_ABSOLUTE_TOL = 1e-12
 #: IRLS: at most this many re-weighting rounds per kernel; stop when no weight moves more.
 IRLS_MAX_ROUNDS = 10
 IRLS_WEIGHT_TOL = 1e-3
+#: The frozen whitening has settled when refreezing it moves the cost by less than this share.
+WHITENING_TOL = 1e-6
 #: A row counts as down-weighted in the report when its final weight is below this.
 DOWNWEIGHTED = 0.5
 
@@ -72,17 +74,25 @@ def calibrate(dataset, *, robust: str = "trim") -> Solution:
               "trim": ["huber", "trim"]}[robust]
     iterations = 0
     for kernel in stages:
+        lm_error = None
         for round_ in range(IRLS_MAX_ROUNDS):
             # weights from the current estimate (the closed-form start first), then LM with
             # them held fixed: a gross outlier never gets full weight, not even in step one
-            z, m = row_sizes(problem, read_values(problem, values))
+            est = read_values(problem, values)
+            z, m = row_sizes(problem, est)
             w = robust_kernels_weights(z, m, kernel)
             change = float(np.max(np.abs(w - problem.weights))) if len(w) else 0.0
             problem.weights = w
-            if round_ > 0 and change < IRLS_WEIGHT_TOL:
+            # the noise blocks' whitening is held fixed too (see Problem.freeze_whitening)
+            problem.freeze_whitening(est)
+            settled = lm_error is not None and abs(graph.error(values) - lm_error) <= \
+                WHITENING_TOL * max(lm_error, 1.0)
+            if round_ > 0 and change < IRLS_WEIGHT_TOL and settled:
                 break
             values, n_it = _levenberg_marquardt(graph, values)
+            lm_error = graph.error(values)
             iterations += n_it
+    problem.freeze_whitening(read_values(problem, values))  # the final point's own noise
     final_error = graph.error(values)
     est = read_values(problem, values)
     findings = analyse(problem, est)  # before the marginals: a singular system is named
@@ -102,6 +112,7 @@ def calibrate(dataset, *, robust: str = "trim") -> Solution:
     stats, chi2_value = residual_statistics(problem, est)
     dof = problem.n_residuals - problem.n_params
     warnings = [f"weak: {f.text}" for f in findings] + consistency_warnings(problem, stats)
+    problem.freeze_whitening(None)  # later users evaluate elsewhere (e.g. at the truth)
     return Solution(
         problem=problem,
         values=est,
