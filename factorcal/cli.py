@@ -68,8 +68,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="detection noise written with the observation (px, default 1)")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
 
-    from . import bench
+    from . import bench, plan
     bench.add_parser(sub)
+    plan.add_parser(sub)
 
     d = sub.add_parser("demo", help="calibrate the bundled default dataset")
     d.add_argument("--out", type=Path, default=Path("factorcal-demo"),
@@ -115,6 +116,10 @@ def main(argv=None) -> int:
                 print(f"  rejected ({reason}): {count}")
             print(f"observations: {args.dataset / summary['file']}")
             return 0
+        if args.command == "plan":
+            from . import plan
+
+            return plan.run(args)
         if args.command == "bench":
             from . import bench
 
