@@ -1,9 +1,11 @@
 """Baselines the joint solve is compared with: OpenCV's closed-form hand-eye and robot-world
 methods on the same data (seed 003 / 004's recipe: intrinsics and per-view board poses first
-with calibrateCamera, then AX = XB or AX = ZB).
+with calibrateCamera, then AX = XB or AX = ZB), and seed 003's sequential dual-robot recipe
+(one hand-eye per robot, then ``b1Hb2 = b1Hw * b2Hw^-1``).
 
-Each function takes a loaded eye-in-hand dataset (one ``base -> flange`` stream, one camera
-observing a checkerboard) and returns ``T_flange_camera`` per method as (R, t), SI.
+``hand_eye_baselines`` takes a loaded eye-in-hand dataset (one ``base -> flange`` stream, one
+camera observing a checkerboard) and returns ``T_flange_camera`` per method as (R, t), SI.
+``dual_robot_sequential`` returns 4x4 matrices (SI) named like the result's keys.
 """
 
 from __future__ import annotations
@@ -11,7 +13,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from .lie import inverse
+from .initialize import _mean_pose  # SciPy's rotation mean and the translation mean
+from .lie import compose, inverse, to_matrix
 
 HAND_EYE_METHODS = {
     "Tsai": cv2.CALIB_HAND_EYE_TSAI,
@@ -26,11 +29,15 @@ ROBOT_WORLD_METHODS = {
 }
 
 
-def _views(ds):
-    """Per view: robot pose T_base_flange and, from calibrateCamera, T_camera_board."""
-    obs = ds.observations[0]
+def _views(ds, obs=None, robot=None):
+    """Per view: robot pose T_base_flange and, from calibrateCamera (unknown intrinsics) or
+    solvePnP (given intrinsics), T_camera_board. ``obs``: the corner observation (default the
+    first), ``robot``: the ``base -> flange`` Stream that carries its camera (default the first
+    stream)."""
+    obs = ds.observations[0] if obs is None else obs
     sensor, target = ds.sensors[obs.sensor], ds.targets[obs.target]
-    robot = next(e for e in ds.edges if e.kind == "stream").stream
+    if robot is None:
+        robot = next(e for e in ds.edges if e.kind == "stream").stream
     board = target.board_points().astype(np.float32)
     times = np.unique(obs.t)
     obj = [board[obs.corner[obs.t == t]] for t in times]
@@ -63,4 +70,40 @@ def hand_eye_baselines(ds) -> dict:
         _, _, R_cf, t_cf = cv2.calibrateRobotWorldHandEye(
             list(R_cb), list(t_cb[..., None]), list(R_fb), list(t_fb[..., None]), method=method)
         out[name] = inverse(np.asarray(R_cf), np.asarray(t_cf).reshape(3))
+    return out
+
+
+def _flange_of(ds, camera_frame):
+    """The unknown edge ``flange -> camera`` of an eye-in-hand camera, and the stream
+    ``base -> flange`` that moves that flange."""
+    hand = next(e for e in ds.edges if e.kind == "unknown" and e.child == camera_frame)
+    arm = next(e for e in ds.edges if e.kind == "stream" and e.child == hand.parent)
+    return hand, arm
+
+
+def dual_robot_sequential(ds, method: str = "Tsai") -> dict:
+    """Seed 003's checkerboard recipe for two robots that see one board.
+
+    Per robot k: ``T_flange_camera`` by OpenCV's ``calibrateHandEye`` (``method``, Tsai in the
+    seed) from solvePnP board poses (the dataset's intrinsics), then the board in that robot's
+    base, ``T_base_board = T_base_flange_i * T_flange_camera * T_camera_board_i`` averaged over
+    the views; finally ``T_base1_base2 = T_base1_board * T_base2_board^-1`` (the seed's
+    ``b1Hb2 = b1Hw * b2Hw^-1``). Returns 4x4 matrices (SI) keyed by the dataset's edge names:
+    the unknown base-to-base edge and each ``T_flange_camera``.
+    """
+    boards, out = {}, {}
+    for obs in (o for o in ds.observations if o.kind == "corner"):
+        hand, arm = _flange_of(ds, ds.sensors[obs.sensor].frame)
+        R_bf, t_bf, R_cb, t_cb = _views(ds, obs, arm.stream)
+        R_fc, t_fc = cv2.calibrateHandEye(list(R_bf), list(t_bf[..., None]), list(R_cb),
+                                          list(t_cb[..., None]),
+                                          method=HAND_EYE_METHODS[method])
+        R_fc, t_fc = np.asarray(R_fc), np.asarray(t_fc).reshape(3)
+        out[hand.name] = to_matrix(R_fc, t_fc)
+        R_bb, t_bb = compose(*compose(R_bf, t_bf, R_fc, t_fc), R_cb, t_cb)
+        boards[arm.parent] = _mean_pose(R_bb, t_bb)
+    link = next(e for e in ds.edges if e.kind == "unknown"
+                and e.parent in boards and e.child in boards)
+    R, t = compose(*boards[link.parent], *inverse(*boards[link.child]))
+    out[link.name] = to_matrix(R, t)
     return out

@@ -23,15 +23,24 @@ MM = 1e-3
 NEES_BAND_PROBABILITY = 0.99
 
 
+def truth_matrix(truth: dict, name: str) -> np.ndarray:
+    """4x4 of ``truth["transforms"][name]`` in metres (truth.yaml is in mm)."""
+    M = np.asarray(truth["transforms"][name]["matrix"], float)
+    M[:3, 3] *= MM
+    return M
+
+
+def pose_error(R, t, M_true) -> np.ndarray:
+    """e with T_true = T_est * Exp(e), GTSAM order (rad, m)."""
+    return gtsam.Pose3.Logmap(gtsam.Pose3(gtsam.Rot3(R), t).between(gtsam.Pose3(M_true)))
+
+
 def variable_error(solution, variable, truth: dict) -> np.ndarray:
     """Error of one variable in its tangent space, SI: T_true = T_est * Exp(e) for poses
     (GTSAM order, rad and m), truth - estimate for vectors."""
     x = solution.values[variable.name]
     if variable.kind == "pose":
-        M = np.asarray(truth["transforms"][variable.name]["matrix"], float)
-        M[:3, 3] *= MM
-        T_est = gtsam.Pose3(gtsam.Rot3(x[0]), x[1])
-        return gtsam.Pose3.Logmap(T_est.between(gtsam.Pose3(M)))
+        return pose_error(x[0], x[1], truth_matrix(truth, variable.name))
     if variable.kind == "spacing":
         return np.asarray(truth["pixel_spacing"][variable.ref]) * MM - x
     if variable.kind == "point":
@@ -100,14 +109,15 @@ def main(argv=None):
     p.add_argument("--scaling", action="store_true",
                    help="also time zphantom_tracked at 300 ... 10,000 frames")
     p.add_argument("--baselines", action="store_true",
-                   help="instead: the handeye rig against OpenCV's hand-eye methods")
+                   help="instead: the classic methods (OpenCV hand-eye, seed 002 / PLUS "
+                   "Z-phantom, seed 004 BXp, seed 003 dual robot) against the joint solve")
     p.add_argument("--outliers", type=float, default=0.0,
                    help="instead: error with this fraction of gross outliers vs clean, per rig")
     args = p.parse_args(argv)
     if args.outliers > 0:
         return outlier_table(args.rigs.split(","), args.seeds, args.outliers)
     if args.baselines:
-        return hand_eye_table(args.seeds)
+        return baselines_table(args.rigs.split(","), args.seeds)
     with tempfile.TemporaryDirectory() as tmp:
         print(f"Monte Carlo, {args.seeds} seeds per rig: RMS error against truth, RMS of the "
               "reported 1-sigma, mean NEES [99 % band]\n")
@@ -143,30 +153,25 @@ def hand_eye_errors(seeds, workdir: Path) -> dict:
     for seed in seeds:
         d = Path(workdir) / f"handeye_{seed}"
         simulate("handeye", d, seed=seed)
-        truth = yaml.safe_load((d / "truth.yaml").read_text())["transforms"]["T_flange_camera"]
-        M = np.asarray(truth["matrix"], float)
-        M[:3, 3] *= MM
+        M = truth_matrix(yaml.safe_load((d / "truth.yaml").read_text()), "T_flange_camera")
         ds = load_dataset(d)
         found = {"factorcal joint": calibrate(ds).values["T_flange_camera"],
                  **hand_eye_baselines(ds)}
         for name, (R, t) in found.items():
-            e = gtsam.Pose3.Logmap(gtsam.Pose3(gtsam.Rot3(R), t).between(gtsam.Pose3(M)))
-            out.setdefault(name, []).append(e)
+            out.setdefault(name, []).append(pose_error(R, t, M))
     return {k: np.asarray(v) for k, v in out.items()}
 
 
-def hand_eye_table(seeds: int):
-    print(f"handeye rig (seed 004's UR5 twin, unknown intrinsics), {seeds} seeds: RMS error of "
-          "T_flange_camera; OpenCV's methods get calibrateCamera's board poses\n")
-    print("| method | translation | rotation | ratio to joint (trans, rot) |")
-    print("|---|---|---|---|")
-    with tempfile.TemporaryDirectory() as tmp:
-        errs = hand_eye_errors(range(seeds), Path(tmp))
-    rms = {k: (np.sqrt(np.mean(np.sum(e[:, 3:] ** 2, 1))) / MM,
-               np.degrees(np.sqrt(np.mean(np.sum(e[:, :3] ** 2, 1))))) for k, e in errs.items()}
-    t0, r0 = rms["factorcal joint"]
-    for k, (t, r) in rms.items():
-        print(f"| {k} | {t:.3f} mm | {r:.3f} deg | {t / t0:.2f}, {r / r0:.2f} |")
+def baselines_table(rigs, seeds: int):
+    """The rigs that have baselines (baselines_us.BASELINES), each method on the same data."""
+    from .baselines_us import BASELINES, compare, table
+
+    print(f"Baselines against the joint solve, {seeds} seeds per rig, the same datasets for "
+          "all: RMS error against truth and its ratio to the joint solve's (translation, "
+          "rotation)\n")
+    rows = [row for rig in rigs if rig in BASELINES
+            for row in compare(rig, range(seeds), quiet=False)]
+    print("\n".join(table(rows)))
 
 
 def outlier_table(rigs, seeds: int, fraction: float):
