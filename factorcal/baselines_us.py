@@ -355,6 +355,38 @@ def _hand_eye(ds, method: str) -> dict:
     return {"T_flange_camera": to_matrix(R, t)}
 
 
+def tracker_robot_opencv(ds, method: str) -> dict:
+    """Seed 002's tracker-to-robot step (AX = YB from tracked marker poses) by OpenCV:
+    ``T_tracker_marker_i = T_tracker_base * T_base_flange_i * T_flange_marker``.
+
+    calibrateHandEye (eye-to-hand form: the fixed "camera" is the tracker, the "target" the
+    marker on the flange; OpenCV wants T_flange_base as "gripper2base" and then returns
+    T_base_tracker as "cam2gripper") or calibrateRobotWorldHandEye (T_marker_tracker
+    T_tracker_base = T_marker_flange T_flange_base: world = tracker, cam = marker)."""
+    import cv2
+
+    robot = next(e for e in ds.edges if e.kind == "stream" and e.parent == "base").stream
+    tracked = next(e for e in ds.edges if e.kind == "stream" and e.parent == "tracker")
+    times = np.intersect1d(np.round(robot.t, 6), np.round(tracked.stream.t, 6))
+    i_r = np.searchsorted(np.round(robot.t, 6), times)
+    i_t = np.searchsorted(np.round(tracked.stream.t, 6), times)
+    R_bf, t_bf = robot.R[i_r], robot.p[i_r]
+    R_tm, t_tm = tracked.stream.R[i_t], tracked.stream.p[i_t]
+    R_fb, t_fb = inverse(R_bf, t_bf)
+    marker = tracked.child
+    if method in HAND_EYE_METHODS:
+        R, t = cv2.calibrateHandEye(list(R_fb), list(t_fb[..., None]), list(R_tm),
+                                    list(t_tm[..., None]), method=HAND_EYE_METHODS[method])
+        return {"T_base_tracker": to_matrix(np.asarray(R), np.asarray(t).reshape(3))}
+    R_mt, t_mt = inverse(R_tm, t_tm)
+    R_tb, t_tb, R_mf, t_mf = cv2.calibrateRobotWorldHandEye(
+        list(R_mt), list(t_mt[..., None]), list(R_fb), list(t_fb[..., None]),
+        method=ROBOT_WORLD_METHODS[method])
+    return {"T_base_tracker": to_matrix(*inverse(np.asarray(R_tb), np.asarray(t_tb).reshape(3))),
+            f"T_flange_{marker}": to_matrix(*inverse(np.asarray(R_mf),
+                                                     np.asarray(t_mf).reshape(3)))}
+
+
 BASELINES = {
     "zphantom_tracked": {
         "seed 002 similar triangles": zphantom_similar_triangles,
@@ -364,6 +396,8 @@ BASELINES = {
     "dual_robot": {"seed 003 sequential (Tsai)": dual_robot_sequential},
     "handeye": {name: partial(_hand_eye, method=name)
                 for name in (*HAND_EYE_METHODS, *ROBOT_WORLD_METHODS)},
+    "tracker_robot": {name: partial(tracker_robot_opencv, method=name)
+                      for name in (*HAND_EYE_METHODS, *ROBOT_WORLD_METHODS)},
 }
 JOINT = "factorcal joint"
 

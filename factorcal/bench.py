@@ -97,19 +97,12 @@ def crlb(solution, truth: dict) -> dict:
 
 
 def baseline_methods(rig: str) -> dict:
-    """method name -> fn(dataset) -> {variable name: estimate (SI; poses as (R, t))}."""
-    out = {}
-    if rig == "handeye":
-        from .baselines import hand_eye_baselines
-        for name in ("Tsai", "Park", "Horaud", "Andreff", "Daniilidis", "Shah", "Li"):
-            out[f"OpenCV {name}"] = (lambda ds, n=name: {"T_flange_camera": hand_eye_baselines(ds)[n]})
-    try:
-        from . import baselines_us
-    except ImportError:
-        return out
-    for name, fn in getattr(baselines_us, "BASELINES", {}).get(rig, {}).items():
-        out[name] = fn
-    return out
+    """method name -> fn(dataset) -> {estimate name: 4x4 matrix (m) or (R, t)}: the registry
+    of factorcal.baselines_us (OpenCV's hand-eye and robot-world methods, seed 002's similar
+    triangles, PLUS's LSQR, seed 004's gradient descent, seed 003's sequential recipe)."""
+    from .baselines_us import BASELINES
+
+    return dict(BASELINES.get(rig, {}))
 
 
 def _pose_error(est, truth_doc) -> np.ndarray:

@@ -63,7 +63,7 @@ def test_bench_command_writes_json(tmp_path):
     doc = json.loads((tmp_path / "bench.json").read_text())
     acc = doc["accuracy"]["handeye"]["unknowns"]["T_flange_camera"]["methods"]
     # the OpenCV baselines ran on the same two seeds as the joint solve
-    assert set(acc) >= {"factorcal joint", "OpenCV Tsai", "OpenCV Shah"}
+    assert set(acc) >= {"factorcal joint", "Tsai", "Shah"}
     assert all(m["runs"] == 2 for m in acc.values())
     names = [t["target"] for t in doc["targets"]]
     assert any("3,000-frame" in n for n in names) is False  # --quick stops at 1,000 frames
