@@ -44,48 +44,86 @@ def detect_chessboard(image: np.ndarray, rows: int, cols: int, method: str = "cl
     return corners.reshape(-1, 2).astype(float) if found else None
 
 
-def chessboard_dataset(images_dir, rows: int, cols: int, square_mm: float, out_dir,
-                       sigma_px: float = CORNER_SIGMA_PX, method: str = "classic") -> dict:
-    """Detect the board in every image of a folder (sorted by name; view k gets t = k s) and
-    write a dataset for intrinsics calibration. Returns a summary (views found, skipped)."""
-    images_dir, out_dir = Path(images_dir), Path(out_dir)
+def image_files(images_dir) -> list[Path]:
+    """The camera images of a folder, sorted by name (view k of the dataset is the k-th)."""
+    images_dir = Path(images_dir)
     files = sorted(p for p in images_dir.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES) \
         if images_dir.is_dir() else []
     if not files:
         raise InputError(str(images_dir), "images", "a folder of camera images",
                          Shown("no image files"))
+    return files
+
+
+def read_grey(path: Path) -> np.ndarray:
+    """One image as 8-bit grey, or InputError naming the file."""
+    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    if img is None:
+        raise InputError(str(path), "image", "an image file OpenCV can read",
+                         Shown("a file that is not an image"))
+    return img
+
+
+def write_corners_dataset(out_dir, *, description: str, image_size, targets: dict,
+                          corners: dict, sigma_px: float, intrinsics: dict | None = None) -> Path:
+    """Write (atomically) a dataset of checkerboard-corner observations from one camera.
+
+    ``targets``: name -> ``{rows, cols, square}`` (inner corners, square in mm), each a
+    ``kind: checkerboard`` target in its own frame (the name) with one unknown pose per view
+    (``T_camera_<name>``, ``unknown: per_sample``). ``corners``: name -> rows
+    ``(t, corner, u, v)`` (s, index j = r*cols + c, px). One target writes ``corners.csv``,
+    several ``corners_<name>.csv``. ``intrinsics``: ``{fx, fy, cx, cy, dist}`` of a calibrated
+    camera, or None to calibrate them.
+    """
+    single = len(targets) == 1
+    files = {name: "corners.csv" if single else f"corners_{name}.csv" for name in targets}
+    doc = {
+        "format": "factorcal-dataset/1",
+        "description": description,
+        "length_unit": "mm",
+        "transforms": [{"parent": "camera", "child": name, "unknown": "per_sample"}
+                       for name in targets],
+        "sensors": {"cam": {"kind": "camera", "frame": "camera", "model": "opencv5",
+                            "intrinsics": "unknown" if intrinsics is None else intrinsics,
+                            "image_size": [int(x) for x in image_size]}},
+        "targets": {name: {"kind": "checkerboard", "frame": name, "rows": int(g["rows"]),
+                           "cols": int(g["cols"]), "square": float(g["square"])}
+                    for name, g in targets.items()},
+        "observations": [{"sensor": "cam", "target": name, "file": files[name],
+                          "sigma_px": sigma_px} for name in targets],
+    }
+    with atomic_dir(out_dir) as tmp:
+        for name, rows in corners.items():
+            buf = io.StringIO()
+            w = csv.writer(buf, lineterminator="\n")
+            w.writerow(["t", "corner", "u", "v"])
+            w.writerows([f"{t:.6f}", int(j), f"{u:.4f}", f"{v:.4f}"] for t, j, u, v in rows)
+            (tmp / files[name]).write_text(buf.getvalue())
+        (tmp / "dataset.yaml").write_text(yaml.safe_dump(doc, sort_keys=False))
+    return Path(out_dir)
+
+
+def chessboard_dataset(images_dir, rows: int, cols: int, square_mm: float, out_dir,
+                       sigma_px: float = CORNER_SIGMA_PX, method: str = "classic") -> dict:
+    """Detect the board in every image of a folder (sorted by name; view k gets t = k s) and
+    write a dataset for intrinsics calibration. Returns a summary (views found, skipped)."""
+    images_dir, out_dir = Path(images_dir), Path(out_dir)
+    files = image_files(images_dir)
     rows_out, skipped, size = [], [], None
     for k, f in enumerate(files):
-        img = cv2.imread(str(f), cv2.IMREAD_GRAYSCALE)
-        if img is None:
-            raise InputError(str(f), "image", "an image file OpenCV can read",
-                             Shown("a file that is not an image"))
+        img = read_grey(f)
         size = size or (img.shape[1], img.shape[0])
         corners = detect_chessboard(img, rows, cols, method)
         if corners is None:
             skipped.append(f.name)
             continue
-        rows_out += [[f"{k:.6f}", j, f"{u:.4f}", f"{v:.4f}"] for j, (u, v) in enumerate(corners)]
-    doc = {
-        "format": "factorcal-dataset/1",
-        "description": f"checkerboard corners of {images_dir.name} (factorcal detect_board): "
-                       f"{len(files) - len(skipped)} of {len(files)} views; view k at t = k s, "
-                       f"in the order {', '.join(f.name for f in files)}",
-        "length_unit": "mm",
-        "transforms": [{"parent": "camera", "child": "board", "unknown": "per_sample"}],
-        "sensors": {"cam": {"kind": "camera", "frame": "camera", "model": "opencv5",
-                            "intrinsics": "unknown", "image_size": list(size)}},
-        "targets": {"board": {"kind": "checkerboard", "frame": "board", "rows": rows,
-                              "cols": cols, "square": square_mm}},
-        "observations": [{"sensor": "cam", "target": "board", "file": "corners.csv",
-                          "sigma_px": sigma_px}],
-    }
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(["t", "corner", "u", "v"])
-    w.writerows(rows_out)
-    with atomic_dir(out_dir) as tmp:
-        (tmp / "corners.csv").write_text(buf.getvalue())
-        (tmp / "dataset.yaml").write_text(yaml.safe_dump(doc, sort_keys=False))
+        rows_out += [(float(k), j, u, v) for j, (u, v) in enumerate(corners)]
+    write_corners_dataset(
+        out_dir,
+        description=f"checkerboard corners of {images_dir.name} (factorcal detect_board): "
+                    f"{len(files) - len(skipped)} of {len(files)} views; view k at t = k s, "
+                    f"in the order {', '.join(f.name for f in files)}",
+        image_size=size, targets={"board": {"rows": rows, "cols": cols, "square": square_mm}},
+        corners={"board": rows_out}, sigma_px=sigma_px)
     return {"views": len(files), "found": len(files) - len(skipped), "skipped": skipped,
             "files": [f.name for f in files], "dataset": out_dir}
