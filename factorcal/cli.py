@@ -54,19 +54,39 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("result_dir", type=Path, help="folder holding result.yaml")
 
     t = sub.add_parser("detect", help="segment raw images into observation CSVs: the N-wires "
-                       "of an imported PLUS recording, or a checkerboard in a folder of images")
+                       "of an imported PLUS recording, or a checkerboard, ChArUco board or markers in "
+                       "a folder of images")
     t.add_argument("dataset", type=Path, help="dataset made by factorcal import-plus, or with "
-                   "--chessboard a folder of camera images")
+                   "--chessboard, --charuco or --aruco a folder of camera images")
     t.add_argument("--chessboard", metavar="ROWSxCOLS", help="inner corners, e.g. 6x9")
-    t.add_argument("--square", type=float, help="checkerboard square (mm)")
+    t.add_argument("--square", type=float, help="checkerboard or ChArUco square (mm)")
     t.add_argument("--detector", choices=("classic", "sb"), default="classic",
                    help="classic: findChessboardCorners + cornerSubPix (OpenCV's sample); "
                    "sb: findChessboardCornersSB")
-    t.add_argument("--out", type=Path, help="with --chessboard: the dataset folder to write")
+    t.add_argument("--out", type=Path, help="with --chessboard, --charuco or --aruco: the "
+                   "dataset folder to write")
     t.add_argument("--config", type=Path, help="PLUS config XML (default: the imported one)")
     t.add_argument("--sigma-px", type=float, default=1.0,
                    help="detection noise written with the observation (px, default 1)")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
+    # ChArUco boards, ArUco / AprilTag markers (factorcal.detect_markers)
+    t.add_argument("--charuco", metavar="SXxSY", help="a ChArUco board of SX x SY squares "
+                   "(with --square, --marker, --dict)")
+    t.add_argument("--marker", "--marker-length", dest="marker_length", type=float,
+                   help="marker side (mm): the ChArUco board's or the --aruco markers'")
+    t.add_argument("--dict", help="the ChArUco board's marker dictionary, e.g. DICT_5X5_100")
+    t.add_argument("--aruco", metavar="DICT", help="single markers of this dictionary, e.g. "
+                   "DICT_4X4_50, or DICT_APRILTAG_36h11 for AprilTags")
+    t.add_argument("--grid", metavar="MXxMY", help="with --aruco: one GridBoard of MX x MY "
+                   "markers (ids from --first-id, gap --separation mm)")
+    t.add_argument("--separation", type=float, help="the GridBoard's marker gap (mm)")
+    t.add_argument("--first-id", type=int, default=0, help="the GridBoard's first marker id")
+    t.add_argument("--legacy", action="store_true", help="ChArUco layout of OpenCV < 4.6 and "
+                   "calib.io (differs for an even number of rows of squares)")
+    t.add_argument("--intrinsics", type=Path, metavar="RESULT", help="with --charuco or "
+                   "--aruco: the intrinsics of a factorcal result.yaml (else unknown)")
+    t.add_argument("--static", action="store_true", help="with --charuco or --aruco: camera "
+                   "and targets still in all images, one pose per target")
 
     d = sub.add_parser("demo", help="calibrate the bundled default dataset")
     d.add_argument("--out", type=Path, default=Path("factorcal-demo"),
@@ -99,6 +119,10 @@ def main(argv=None) -> int:
             html, md = _report(args.result_dir)
             print(f"report: {html}\nsummary: {md}")
             return 0
+        if args.command == "detect" and (args.charuco or args.aruco):
+            from .detect_markers import run as detect_markers
+
+            return detect_markers(args)
         if args.command == "detect" and args.chessboard:
             return _detect_chessboard(args)
         if args.command == "detect":

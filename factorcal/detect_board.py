@@ -70,7 +70,8 @@ def write_corners_dataset(out_dir, *, description: str, image_size, targets: dic
 
     ``targets``: name -> ``{rows, cols, square}`` (inner corners, square in mm), each a
     ``kind: checkerboard`` target in its own frame (the name) with one unknown pose per view
-    (``T_camera_<name>``, ``unknown: per_sample``). ``corners``: name -> rows
+    (``T_camera_<name>``, ``unknown: per_sample``), or with ``static: True`` one unknown pose
+    for all views (camera and target both still; the result then lists it). ``corners``: name -> rows
     ``(t, corner, u, v)`` (s, index j = r*cols + c, px). One target writes ``corners.csv``,
     several ``corners_<name>.csv``. ``intrinsics``: ``{fx, fy, cx, cy, dist}`` of a calibrated
     camera, or None to calibrate them.
@@ -81,8 +82,9 @@ def write_corners_dataset(out_dir, *, description: str, image_size, targets: dic
         "format": "factorcal-dataset/1",
         "description": description,
         "length_unit": "mm",
-        "transforms": [{"parent": "camera", "child": name, "unknown": "per_sample"}
-                       for name in targets],
+        "transforms": [{"parent": "camera", "child": name,
+                        "unknown": True if g.get("static") else "per_sample"}
+                       for name, g in targets.items()],
         "sensors": {"cam": {"kind": "camera", "frame": "camera", "model": "opencv5",
                             "intrinsics": "unknown" if intrinsics is None else intrinsics,
                             "image_size": [int(x) for x in image_size]}},
