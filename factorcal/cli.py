@@ -54,8 +54,8 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("result_dir", type=Path, help="folder holding result.yaml")
 
     t = sub.add_parser("detect", help="segment raw images into observation CSVs: the N-wires "
-                       "of an imported PLUS recording, or a checkerboard, ChArUco board or markers in "
-                       "a folder of images")
+                       "of an imported PLUS recording, or a checkerboard, ChArUco board or "
+                       "markers in a folder of images")
     t.add_argument("dataset", type=Path, help="dataset made by factorcal import-plus, or with "
                    "--chessboard, --charuco or --aruco a folder of camera images")
     t.add_argument("--chessboard", metavar="ROWSxCOLS", help="inner corners, e.g. 6x9")

@@ -141,6 +141,8 @@ def grid_lattice(markers_x: int, markers_y: int, length: float, separation: floa
 
 
 def marker_detector(dict_name: str) -> cv2.aruco.ArucoDetector:
+    """OpenCV's marker detector for one dictionary, corners by ``cornerSubPix`` (the start of
+    :func:`refine_marker_corners`; OpenCV's default leaves them on the contour, ~0.5 px off)."""
     params = cv2.aruco.DetectorParameters()
     params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
     return cv2.aruco.ArucoDetector(aruco_dictionary(dict_name), params)
@@ -164,7 +166,8 @@ def detect_markers(image: np.ndarray, detector: cv2.aruco.ArucoDetector, refine:
     corners, ids, _ = detector.detectMarkers(image)
     if ids is None:
         return {}
-    cells = detector.getDictionary().markerSize + 2 * detector.getDetectorParameters().markerBorderBits
+    params = detector.getDetectorParameters()
+    cells = detector.getDictionary().markerSize + 2 * params.markerBorderBits
     grey = image.astype(np.float32)
     out = {}
     for c, i in zip(corners, ids.reshape(-1)):
@@ -314,7 +317,7 @@ def _summary(files, skipped, corners, ms, out_dir, targets):
                          "at least one view in which the board or a marker is found",
                          Finding(f"none of {len(files)} views ({'; '.join(reasons)})"))
     return {"views": len(files), "found": len(files) - len(skipped), "skipped": skipped,
-            "files": [f.name for f in files], "targets": sorted(targets),
+            "files": [f.name for f in files], "targets": list(targets),
             "corners": sum(len(v) for v in corners.values()), "ms_per_frame": ms,
             "dataset": Path(out_dir)}
 
@@ -405,12 +408,15 @@ def marker_dataset(images_dir, dict_name: str, marker_mm: float, out_dir, *,
             return out
 
     corners, skipped, size, ms = _views(files, one, quiet)
+    # marker_2 before marker_10: by id
+    targets = dict(sorted(targets.items(), key=lambda kv: (len(kv[0]), kv[0])))
     summary = _summary(files, skipped, corners, ms, out_dir, targets)
     what = (f"{grid[0]}x{grid[1]} GridBoard of {marker_mm:g} mm markers, gap "
-            f"{separation_mm:g} mm, {dict_name}" if grid else f"{marker_mm:g} mm {dict_name} markers")
+            f"{separation_mm:g} mm, {dict_name}" if grid else
+            f"{marker_mm:g} mm {dict_name} markers")
     write_corners_dataset(
         out_dir, description=_description("marker", images_dir, files, skipped, what),
-        image_size=size, targets={k: targets[k] for k in sorted(targets)}, corners=corners,
+        image_size=size, targets=targets, corners=corners,
         sigma_px=sigma_px, intrinsics=intrinsics)
     return summary
 

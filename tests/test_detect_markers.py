@@ -348,3 +348,50 @@ def test_grid_board_and_separate_markers(tmp_path):
         p_marker = ds.targets[o.target].board_points()[o.corner]
         p_grid = p_marker + obj[i][0]  # the marker frame is the grid's, moved to its TL corner
         assert np.linalg.norm(o.uv - _project(p_grid, R, t), axis=1).max() < CORNER_TOL_PX
+
+
+def test_legacy_charuco_layout_needs_legacy(tmp_path):
+    """A board of an even number of rows drawn in the pre-4.6 (calib.io) layout: its markers
+    are found either way, its corners only with ``legacy``; without it the view is refused."""
+    rng = np.random.default_rng(5)
+    sx, sy = 5, 4
+    board = charuco_board(sx, sy, SQUARE, MARKER, DICT, legacy=True)
+    size = (sx * PX_PER_SQUARE + 2 * MARGIN_PX, sy * PX_PER_SQUARE + 2 * MARGIN_PX)
+    src = board.generateImage(size, marginSize=MARGIN_PX)
+    R, t = _pose([0.2, -0.1, 0.1], [0.0, 0.0, 0.4], [sx * SQUARE / 2, sy * SQUARE / 2, 0])
+    images = tmp_path / "images"
+    images.mkdir()
+    cv2.imwrite(str(images / "view.png"), _render(src, PX_PER_SQUARE / SQUARE, MARGIN_PX, R, t,
+                                                  rng))
+    with pytest.raises(InputError, match="no board corners"):
+        charuco_dataset(images, sx, sy, 30.0, 22.0, DICT, tmp_path / "modern")
+    s = charuco_dataset(images, sx, sy, 30.0, 22.0, DICT, tmp_path / "legacy", legacy=True)
+    assert s["found"] == 1 and s["corners"] == (sx - 1) * (sy - 1)
+
+
+def test_cli_from_charuco_intrinsics_to_a_marker_dataset(charuco_views, tmp_path, capsys):
+    """calibrate the ChArUco views, then detect --aruco ... --intrinsics RESULT: the marker
+    dataset carries the calibrated intrinsics."""
+    d, _, _ = charuco_views
+    assert main(["detect", str(d), "--charuco", f"{SX}x{SY}", "--square", "30", "--marker",
+                 "22", "--dict", DICT, "--out", str(tmp_path / "ds"), "--quiet"]) == 0
+    assert main(["calibrate", str(tmp_path / "ds"), "--out", str(tmp_path / "res"),
+                 "--quiet"]) == 0
+    result = yaml.safe_load((tmp_path / "res" / "result.yaml").read_text())["intrinsics"]["cam"]
+    src, ppm, margin = _marker_drawing("DICT_4X4_50", 3, 0.05)
+    images = tmp_path / "markers"
+    images.mkdir()
+    R, t = _pose([0.3, 0.2, 0.0], [0.0, 0.0, 0.4], [0.025, 0.025, 0])
+    cv2.imwrite(str(images / "a.png"), _render(src, ppm, margin, R, t, np.random.default_rng(6)))
+    capsys.readouterr()
+    assert main(["detect", str(images), "--aruco", "DICT_4X4_50", "--marker-length", "50",
+                 "--intrinsics", str(tmp_path / "res"), "--out", str(tmp_path / "mk")]) == 0
+    assert "marker_3" in capsys.readouterr().out
+    doc = yaml.safe_load((tmp_path / "mk" / "dataset.yaml").read_text())
+    cam = doc["sensors"]["cam"]["intrinsics"]
+    assert [cam[k] for k in ("fx", "fy", "cx", "cy")] == \
+        pytest.approx([result[k] for k in ("fx", "fy", "cx", "cy")], rel=1e-12)
+    assert doc["targets"]["marker_3"] == {"kind": "checkerboard", "frame": "marker_3",
+                                          "rows": 2, "cols": 2, "square": 50.0}
+    assert doc["transforms"] == [{"parent": "camera", "child": "marker_3",
+                                  "unknown": "per_sample"}]
