@@ -29,8 +29,9 @@ from factorcal.errors import InputError
 from factorcal.solve import calibrate
 
 SIZE = (640, 480)
-#: the simulated camera (px), no lens distortion
+#: the simulated camera (px) and its lens (OpenCV's k1, k2, p1, p2, k3: a wide-angle barrel)
 K_TRUE = np.array([[600.0, 0.0, 322.0], [0.0, 605.0, 238.0], [0.0, 0.0, 1.0]])
+DIST_TRUE = np.array([-0.25, 0.08, 0.0, 0.0, 0.0])
 SUPERSAMPLE = 4
 BLUR_PX = 0.7  # Gaussian sigma of the optics (px)
 NOISE_GREY = 2.0  # std of the sensor noise (grey levels of 255)
@@ -40,32 +41,56 @@ PX_PER_SQUARE = 120
 MARGIN_PX = 40
 #: Detected against projected corners. The written corner noise (CORNER_SIGMA_PX, 0.4 px) is
 #: what real lenses and prints give; on these renders the detectors do far better (ChArUco
-#: saddles ~0.04 px RMS, refined marker corners ~0.03 px, OpenCV's cornerSubPix marker corners
-#: 0.15-0.35 px because it pulls a blurred convex corner inwards). 0.2 px is half the written
-#: sigma and fails for that inward bias, so a corner passes only without it.
+#: saddles 0.04-0.09 px RMS per view, max 0.17 px, through the barrel lens; refined marker
+#: corners ~0.01-0.05 px; OpenCV's cornerSubPix marker corners 0.15-0.35 px, because it pulls a
+#: blurred convex corner inwards). 0.2 px is half the written sigma and about 4x the renders'
+#: RMS; it fails for that inward bias (and for a straight-line edge fit under the lens,
+#: 0.3-0.5 px), so a corner passes only without them.
 CORNER_TOL_PX = 0.2
-#: The corner noise written into the synthetic datasets: a little above the detectors' RMS on
-#: these renders (0.04 px), so that the solver's covariance is that of the data, not inflated
-#: tenfold by the default 0.4 px; the calibration's own residual RMS is checked to stay below.
-SYNTH_SIGMA_PX = 0.06
+#: The corner noise written into the synthetic datasets: a little above the ChArUco corners'
+#: RMS on these renders (0.06 px), so that the solver's covariance is that of the data, not
+#: inflated sevenfold by the default 0.4 px; the calibration's own residual RMS is checked to
+#: stay below it.
+SYNTH_SIGMA_PX = 0.08
 N_SIGMA = 4.0
 
 
-def _render(src, ppm, margin, R, t, rng, K=K_TRUE):
+def _render(src, ppm, margin, R, t, rng, K=K_TRUE, dist=None):
     """Grey camera image of a flat drawing ``src`` (ppm px per metre, margin px) at pose
-    T_camera_board = (R, t)."""
+    T_camera_board = (R, t); with ``dist`` (OpenCV's k1, k2, p1, p2, k3) through that lens."""
     A = np.array([[ppm, 0, margin - 0.5], [0, ppm, margin - 0.5], [0, 0, 1.0]])
     H = K @ np.column_stack([R[:, 0], R[:, 1], t]) @ np.linalg.inv(A)
     c = (SUPERSAMPLE - 1) / 2  # pixel centre u of the image is SUPERSAMPLE*u + c of the fine one
     S = np.array([[SUPERSAMPLE, 0, c], [0, SUPERSAMPLE, c], [0, 0, 1.0]])
-    fine = cv2.warpPerspective(src, S @ H, (SIZE[0] * SUPERSAMPLE, SIZE[1] * SUPERSAMPLE),
-                               flags=cv2.INTER_LINEAR, borderValue=255)
+    fine_size = (SIZE[0] * SUPERSAMPLE, SIZE[1] * SUPERSAMPLE)
+    if dist is None:
+        fine = cv2.warpPerspective(src, S @ H, fine_size, flags=cv2.INTER_LINEAR,
+                                   borderValue=255)
+    else:  # each fine pixel looks along its undistorted ray: on a coarse grid, interpolated
+        step = 8
+        gu, gv = np.meshgrid(np.arange(0, fine_size[0] + step, step),
+                             np.arange(0, fine_size[1] + step, step))
+        uv = np.stack([(gu - c) / SUPERSAMPLE, (gv - c) / SUPERSAMPLE], -1).reshape(-1, 1, 2)
+        crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
+        xn = cv2.undistortPoints(uv.astype(np.float64), K, np.asarray(dist, float), None, None,
+                                 None, crit).reshape(-1, 2)
+        q = np.column_stack([xn, np.ones(len(xn))]) @ (np.linalg.inv(H) @ K).T
+        q = (q[:, :2] / q[:, 2:]).reshape(gu.shape + (2,)).astype(np.float32)
+        # grid node (i, j) sits at fine pixel (i, j) * step: bilinear between the nodes
+        fu, fv = np.meshgrid(np.arange(fine_size[0], dtype=np.float32) / step,
+                             np.arange(fine_size[1], dtype=np.float32) / step)
+        mu, mv = (cv2.remap(q[..., k], fu, fv, cv2.INTER_LINEAR) for k in (0, 1))
+        fine = cv2.remap(src, mu, mv, cv2.INTER_LINEAR, borderValue=255)
     img = cv2.resize(fine, SIZE, interpolation=cv2.INTER_AREA).astype(float)
     img = cv2.GaussianBlur(img, (0, 0), BLUR_PX) + rng.normal(0.0, NOISE_GREY, img.shape)
     return np.clip(np.round(img), 0, 255).astype(np.uint8)
 
 
-def _project(P, R, t, K=K_TRUE):
+def _project(P, R, t, K=K_TRUE, dist=None):
+    if dist is not None:
+        rv = cv2.Rodrigues(np.asarray(R, float))[0]
+        return cv2.projectPoints(np.asarray(P, float), rv, np.asarray(t, float), K,
+                                 np.asarray(dist, float))[0].reshape(-1, 2)
     q = (K @ (P @ R.T + t).T).T
     return q[:, :2] / q[:, 2:]
 
@@ -108,7 +133,8 @@ CHARUCO_VIEWS = [
 
 @pytest.fixture(scope="module")
 def charuco_views(tmp_path_factory):
-    """The ten views written as PNGs, with their true poses T_camera_opencvboard."""
+    """The ten views (through DIST_TRUE's lens) written as PNGs, with their true poses
+    T_camera_opencvboard."""
     rng = np.random.default_rng(1)
     board, src, ppm = _charuco_drawing()
     centre = [SX * SQUARE / 2, SY * SQUARE / 2, 0.0]
@@ -116,7 +142,8 @@ def charuco_views(tmp_path_factory):
     poses = []
     for k, (rv, c) in enumerate(CHARUCO_VIEWS):
         R, t = _pose(rv, c, centre)
-        cv2.imwrite(str(d / f"view{k:02d}.png"), _render(src, ppm, MARGIN_PX, R, t, rng))
+        cv2.imwrite(str(d / f"view{k:02d}.png"), _render(src, ppm, MARGIN_PX, R, t, rng,
+                                                         dist=DIST_TRUE))
         poses.append((R, t))
     return d, board, poses
 
@@ -174,7 +201,7 @@ def test_charuco_corners_where_projected(charuco_views):
         ids, uv = detect_charuco(img, detector)
         times.append(time.perf_counter() - start)
         assert len(ids) >= 0.8 * len(truth), (k, len(ids))
-        errors.append(np.linalg.norm(uv - _project(truth[ids], R, t), axis=1))
+        errors.append(np.linalg.norm(uv - _project(truth[ids], R, t, dist=DIST_TRUE), axis=1))
     e = np.concatenate(errors)
     print(f"ChArUco corners: RMS {np.sqrt(np.mean(e ** 2)):.3f} px, max {e.max():.3f} px, "
           f"{len(e)} corners; {1e3 * np.median(times):.1f} ms per 640x480 image")
@@ -208,8 +235,32 @@ def test_marker_corners_where_projected(dict_name):
     assert subpix.max() > CORNER_TOL_PX  # the bias the refinement removes is there
 
 
+def test_marker_corners_through_a_barrel_lens():
+    """(a) under DIST_TRUE the marker's edges bend; near the image corners, where they bend
+    most, the quadratic edge fit still puts every corner within CORNER_TOL_PX (a line fit is
+    0.3-0.5 px off there)."""
+    rng = np.random.default_rng(7)
+    L, marker_id = 0.06, 7
+    src, ppm, margin = _marker_drawing("DICT_4X4_50", marker_id, L)
+    detector = marker_detector("DICT_4X4_50")
+    P = np.array([[0, 0, 0], [L, 0, 0], [L, L, 0], [0, L, 0.0]])
+    errors = []
+    for centre in ([0.12, 0.08, 0.3], [-0.12, 0.07, 0.28], [0.12, -0.07, 0.3],
+                   [-0.1, -0.08, 0.3]):
+        R, t = _pose([0.2, -0.2, 0.3], centre, [L / 2, L / 2, 0])
+        img = _render(src, ppm, margin, R, t, rng, dist=DIST_TRUE)
+        found = detect_markers(img, detector)
+        assert list(found) == [marker_id]
+        errors.append(np.linalg.norm(found[marker_id] - _project(P, R, t, dist=DIST_TRUE),
+                                     axis=1))
+    e = np.concatenate(errors)
+    print(f"marker corners through the lens: max {e.max():.3f} px")
+    assert e.max() < CORNER_TOL_PX, e
+
+
 def test_charuco_calibration_recovers_the_intrinsics(charuco_views, tmp_path):
-    """(b) ten views, intrinsics unknown: fx, fy, cx, cy within N_SIGMA of the truth."""
+    """(b) ten views, intrinsics unknown: fx, fy, cx, cy and the lens's k1, k2 within N_SIGMA
+    of the truth."""
     d, _, _ = charuco_views
     s = charuco_dataset(d, SX, SY, SQUARE * 1e3, MARKER * 1e3, DICT, tmp_path / "ds",
                         sigma_px=SYNTH_SIGMA_PX)
@@ -217,12 +268,12 @@ def test_charuco_calibration_recovers_the_intrinsics(charuco_views, tmp_path):
     ds = load_dataset(tmp_path / "ds")
     assert ds.targets["board"].rows == SY - 1 and ds.targets["board"].cols == SX - 1
     sol = calibrate(tmp_path / "ds")
-    x = sol.values["intrinsics/cam"][:4]
-    std = np.sqrt(np.diag(sol.covariance["intrinsics/cam"]))[:4]
-    truth = K_TRUE[[0, 1, 0, 1], [0, 1, 2, 2]]
+    x = sol.values["intrinsics/cam"][:6]
+    std = np.sqrt(np.diag(sol.covariance["intrinsics/cam"]))[:6]
+    truth = np.concatenate([K_TRUE[[0, 1, 0, 1], [0, 1, 2, 2]], DIST_TRUE[:2]])
     z = (x - truth) / std
     rms = sol.residuals["cam/board"]["rms_px"]
-    print(f"fx fy cx cy {np.round(x, 2)} std {np.round(std, 3)} z {np.round(z, 2)}; "
+    print(f"fx fy cx cy k1 k2 {np.round(x, 3)} std {np.round(std, 3)} z {np.round(z, 2)}; "
           f"residual RMS {rms:.3f} px")
     assert np.all(np.abs(z) < N_SIGMA), z
     assert rms < SYNTH_SIGMA_PX  # the written sigma is not below the data's own noise
