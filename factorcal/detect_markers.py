@@ -376,6 +376,9 @@ def marker_dataset(images_dir, dict_name: str, marker_mm: float, out_dir, *,
     detector = marker_detector(dict_name)
     files = image_files(images_dir)
     if grid is not None:
+        if min(grid) < 1 or first_id < 0:
+            raise InputError("command line", "--grid / --first-id", "at least 1 x 1 markers "
+                             "and a first id >= 0", f"{grid[0]}x{grid[1]}, {first_id}")
         if separation_mm is None or not separation_mm > 0:
             raise InputError("command line", "--separation", "the gap between the grid's "
                              "markers in mm (> 0)", separation_mm)
@@ -441,8 +444,12 @@ def intrinsics_from_result(path) -> dict:
         raise InputError(str(path), "intrinsics", "the intrinsics of exactly one camera",
                          Finding(f"{len(cams) if isinstance(cams, dict) else 0} cameras"))
     cam = next(iter(cams.values()))
-    return {k: [float(x) for x in cam[k]] if k == "dist" else float(cam[k])
-            for k in ("fx", "fy", "cx", "cy", "dist")}
+    try:
+        return {k: [float(x) for x in cam[k]] if k == "dist" else float(cam[k])
+                for k in ("fx", "fy", "cx", "cy", "dist")}
+    except (KeyError, TypeError, ValueError):
+        raise InputError(str(path), "intrinsics", "fx, fy, cx, cy and dist of the camera",
+                         Finding("some are missing or not numbers")) from None
 
 
 # --- command line -------------------------------------------------------------------------------

@@ -400,6 +400,11 @@ def test_grid_board_and_separate_markers(tmp_path):
         p_grid = p_marker + obj[i][0]  # the marker frame is the grid's, moved to its TL corner
         assert np.linalg.norm(o.uv - _project(p_grid, R, t), axis=1).max() < CORNER_TOL_PX
 
+    # ids 5..10 as the grid: only marker 5 of this image belongs, 4 corners cannot start a pose
+    with pytest.raises(InputError, match="fewer than 6 corners"):
+        marker_dataset(images, "DICT_4X4_50", GRID_L * 1e3, tmp_path / "one", grid=GRID,
+                       separation_mm=GRID_SEP * 1e3, first_id=5)
+
 
 def test_legacy_charuco_layout_needs_legacy(tmp_path):
     """A board of an even number of rows drawn in the pre-4.6 (calib.io) layout: its markers
