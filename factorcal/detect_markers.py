@@ -26,11 +26,20 @@ solves it.
   first marker, x along a row, y down the board) is the lattice's.
 
 Marker corners: OpenCV's ``CORNER_REFINE_SUBPIX`` (``cornerSubPix``) pulls the convex corner of
-a blurred marker inwards (0.1-0.3 px on the renders of tests/test_detect_markers.py, growing with
-the blur), so each corner is then re-placed where the fitted outer edges of the marker meet
+a blurred marker inwards (0.15-0.35 px on the renders of tests/test_detect_markers.py, growing
+with the blur), so each corner is then re-placed where the fitted outer edges of the marker meet
 (:func:`refine_marker_corners`: the 50 % grey crossing along each edge, a quadratic per edge so
-that lens distortion's bend of the edge does not bias the corner). ChArUco corners are saddle
-points, which ``cornerSubPix`` finds without that bias; they are left as OpenCV gives them.
+that lens distortion's bend of the edge does not bias the corner: < 0.05 px on those renders,
+also near the corners of a k1 = -0.25 image, where a straight-line fit is 0.3-0.5 px off).
+ChArUco corners are saddle points, which ``cornerSubPix`` finds without that bias; they are
+left as OpenCV gives them.
+
+Views are skipped (and named in the summary) when they show no markers, or fewer than
+MIN_VIEW_CORNERS corners of a board: factorcal.initialize starts a view's pose only from 6
+corners, which also means that, as it stands, a single marker (4 corners) cannot be
+initialised; a GridBoard or a ChArUco board can. A pose per view (``unknown: per_sample``) is
+solved but not listed in result.yaml; with ``static`` (camera and targets still) each target
+gets one pose ``T_camera_<target>``, which is.
 """
 
 from __future__ import annotations
