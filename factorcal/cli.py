@@ -68,6 +68,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="detection noise written with the observation (px, default 1)")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
 
+    from .validate import add_parser as add_validate
+    add_validate(sub)
+
     d = sub.add_parser("demo", help="calibrate the bundled default dataset")
     d.add_argument("--out", type=Path, default=Path("factorcal-demo"),
                    help="output directory (default ./factorcal-demo)")
@@ -112,6 +115,9 @@ def main(argv=None) -> int:
                 print(f"  rejected ({reason}): {count}")
             print(f"observations: {args.dataset / summary['file']}")
             return 0
+        if args.command == "validate":
+            from .validate import run as run_validate
+            return run_validate(args)
         if args.command == "demo":
             from factorcal.datasets import default_dataset
 

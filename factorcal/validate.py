@@ -1,0 +1,895 @@
+"""Validation on held-out data: the metrics the seeds report (DESIGN.md section 8).
+
+``validate(result, dataset)`` takes a ``factorcal-result/1`` (a path or its loaded document) and
+a held-out ``factorcal-dataset/1`` with the same unknown edges, puts the result's estimates in
+place of the unknowns, and computes, per observation of the dataset, the metrics that apply:
+
+=====================  ==========================================================================
+observation            metrics (entry ``kind``)
+=====================  ==========================================================================
+US points              ``point_reconstruction`` (seed 004): each point mapped into the target's
+                       frame by the calibrated chain (``B_i X p_i``); accuracy against the known
+                       point (when the dataset gives its ``position``), precision about the mean,
+                       the PRE of every row
+US wires               ``nwire`` (PLUS): the middle-wire 3-D reprojection error per frame and N
+                       pattern (mean / std over the best 95 %), and the 2-D in-plane error per
+                       wire (length unit and px)
+camera corners         ``pose_spread`` (seed 004 hand-eye): the fixed board's pose in the frame it
+                       is attached to, one PnP per view through the calibrated chain; per axis
+                       mean absolute deviation and std of x, y, z and roll, pitch, yaw; and the
+                       held-out reprojection RMS (px). Two cameras seeing one board in one frame
+                       give a ``pose_agreement`` entry (how far their mean board poses differ).
+                       The reprojection RMS is ``sqrt(mean |r|^2)`` over corners (OpenCV's RMS,
+                       sqrt(2) times the per-axis RMS) through the full calibrated chain.
+pointer touches        ``pointer_touch`` (seed 003): linear error of the touching tips, mean and
+                       std, and the Z-axis rotation error (tangential error over the distance from
+                       the workspace centre)
+=====================  ==========================================================================
+
+The 3-D reconstruction metrics of seed 002 need a CAD mesh, which the dataset format does not
+carry: ``reconstruct_points`` and ``reconstruction_errors`` are library functions (see
+``factorcal.datasets.cad`` for the mock-up and a simulated sweep).
+
+The document ``validate`` returns (and ``factorcal validate`` writes as ``validation.yaml``)::
+
+    format: factorcal-validation/1
+    length_unit: mm            # every length below (the result's unit)
+    angle_unit: deg            # every angle below
+    dataset: <path>
+    result: <path or null>
+    metrics:                   # one entry per observation (label "sensor/target"), plus
+      us/cross:                #   "target:sensorA|sensorB" entries of kind pose_agreement
+        kind: point_reconstruction
+        ...                    # see the metric functions for the keys; each entry repeats
+        unit: mm               #   its units: unit (lengths), angle_unit, and *_px in pixels
+    skipped: [{observation, reason}]
+
+Statistics: std is the population std (1/N), as seed 004 writes it; ``rms`` the root mean
+square. All metric functions below are pure numpy on SI inputs (metres, radians) and return SI;
+``validate`` converts to the result's unit.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from .errors import Finding, InputError
+from .lie import compose, inverse, so3_log
+
+VALIDATION_FORMAT = "factorcal-validation/1"
+RESULT_FILE = "result.yaml"
+VALIDATION_FILE = "validation.yaml"
+#: PLUS's 3-D reprojection error statistics use the best 95 % of the (frame, N) errors.
+PLUS_BEST_FRACTION = 0.95
+#: Two wires of an N are parallel when the sine of their angle is below this.
+PARALLEL_SIN_MAX = 1e-6
+#: An N's diagonal must start and end on its two parallel wires (within this, metres).
+ON_WIRE_TOL_M = 1e-6
+#: A rotation matrix read from result.yaml may be off orthonormal by this much.
+ROT_ORTHO_TOL = 1e-6
+UNIT_SCALE = {"mm": 1e-3, "m": 1.0}
+
+
+# ================================================================================================
+# metric functions (pure numpy, SI)
+# ================================================================================================
+
+
+def _stats(x: np.ndarray) -> dict:
+    x = np.asarray(x, float)
+    if x.size == 0:
+        return {"count": 0}
+    return {"count": int(x.size), "mean": float(np.mean(x)), "std": float(np.std(x)),
+            "rms": float(np.sqrt(np.mean(x**2))), "max": float(np.max(x))}
+
+
+def point_reconstruction(p: np.ndarray, c: np.ndarray | None = None) -> dict:
+    """Seed 004's point reconstruction metrics of points ``p`` (N, 3), metres, all in one frame.
+
+    - ``precision = || sqrt(mean_i (p_i - mean)^2) ||`` (component-wise rms, then its norm), m;
+    - ``accuracy = || sqrt(mean_i (p_i - c)^2) ||`` against the known point ``c`` (3,), m (only
+      when ``c`` is given);
+    - ``pre``: the point reconstruction error of each row, ``|p_i - c|`` (or ``|p_i - mean|``
+      without ``c``), m, with its statistics ``pre_stats``;
+    - ``mean``: the mean point (3,), m; ``bias``: ``|mean - c|``, m.
+    """
+    p = np.asarray(p, float).reshape(-1, 3)
+    mean = p.mean(axis=0)
+    out = {"count": len(p), "mean": mean,
+           "precision": float(np.linalg.norm(np.sqrt(np.mean((p - mean) ** 2, axis=0))))}
+    ref = mean
+    if c is not None:
+        c = np.asarray(c, float)
+        out["accuracy"] = float(np.linalg.norm(np.sqrt(np.mean((p - c) ** 2, axis=0))))
+        out["bias"] = float(np.linalg.norm(mean - c))
+        ref = c
+    out["pre"] = np.linalg.norm(p - ref, axis=1)
+    out["pre_stats"] = _stats(out["pre"])
+    return out
+
+
+def best_fraction_stats(errors: np.ndarray, fraction: float = PLUS_BEST_FRACTION) -> dict:
+    """Mean and std (population) of the smallest ``floor(fraction * N)`` (at least one) errors,
+    as PLUS reports its 3-D reprojection error; plus the count used and the count given."""
+    e = np.sort(np.asarray(errors, float).reshape(-1))
+    if e.size == 0:
+        return {"count": 0, "used": 0}
+    k = max(1, int(math.floor(fraction * e.size + 1e-9)))
+    return {"count": int(e.size), "used": k, "mean": float(np.mean(e[:k])),
+            "std": float(np.std(e[:k])), "fraction": float(fraction)}
+
+
+def wire_inplane_errors(R, t, a, b, uv, spacing):
+    """PLUS's 2-D in-plane error of each detected wire point.
+
+    ``R, t`` (N, 3, 3), (N, 3): ``T_image_wires`` per row (m); ``a, b`` (N, 3): two points of the
+    row's wire in the wires frame (m); ``uv`` (N, 2) px; ``spacing`` (2,) m/px. The wire cuts
+    the image plane (z = 0) at ``q``; the error is ``q_xy - [s_u u, s_v v]``.
+
+    Returns ``(e_len (N,) m, e_px (N,) px, valid (N,))``: the norm of that difference in metres
+    and in pixels (``|q_xy / s - uv|``). Rows whose wire is parallel to the plane are invalid.
+    """
+    from factorcal.factors import us_wire
+
+    r_px, _, _, ok = us_wire.residual(R, t, a, b, uv, np.asarray(spacing, float))
+    e_len = np.linalg.norm(r_px * np.asarray(spacing, float), axis=1)
+    return e_len, np.linalg.norm(r_px, axis=1), ok
+
+
+def n_patterns(wires: np.ndarray) -> list[tuple[int, int, int, int]]:
+    """The N patterns of a wire target (W, 2, 3): consecutive triples ``(i, i+1, i+2)`` whose
+    first and last wires are parallel, the middle one is not, and the middle (diagonal) wire
+    starts on one parallel wire and ends on the other. Returns ``(first, diagonal, last, start)``
+    with ``start`` the parallel wire on which the diagonal's first end point lies."""
+    out = []
+    for i in range(0, len(wires) - 2, 3):
+        w1, w2, w3 = wires[i], wires[i + 1], wires[i + 2]
+        d1, d2, d3 = (w[1] - w[0] for w in (w1, w2, w3))
+        d1, d2, d3 = (d / np.linalg.norm(d) for d in (d1, d2, d3))
+        if np.linalg.norm(np.cross(d1, d3)) > PARALLEL_SIN_MAX or \
+                np.linalg.norm(np.cross(d1, d2)) < PARALLEL_SIN_MAX:
+            continue
+
+        def dist(p, w, d):
+            v = p - w[0]
+            return float(np.linalg.norm(v - (v @ d) * d))
+
+        if dist(w2[0], w1, d1) < ON_WIRE_TOL_M and dist(w2[1], w3, d3) < ON_WIRE_TOL_M:
+            out.append((i, i + 1, i + 2, i))
+        elif dist(w2[0], w3, d3) < ON_WIRE_TOL_M and dist(w2[1], w1, d1) < ON_WIRE_TOL_M:
+            out.append((i, i + 1, i + 2, i + 2))
+    return out
+
+
+def nwire_middle_errors(uv_start, uv_mid, uv_end, spacing, diagonal, R, t):
+    """PLUS's 3-D reprojection error of the middle wire of one N pattern, per frame.
+
+    ``uv_start, uv_mid, uv_end`` (N, 2) px: the detected points of the parallel wire that the
+    diagonal starts on, of the diagonal, of the other parallel wire; ``spacing`` (2,) m/px;
+    ``diagonal`` (2, 3): the diagonal's end points in the wires frame (m), start first;
+    ``R, t``: ``T_image_wires`` per frame. Similar triangles (seed 002 eq. 3-4) place the middle
+    point on the diagonal at ``alpha = |I_s I_m| / |I_s I_e|`` (distances in the image plane,
+    metres); it is mapped into the image frame and compared with the detected middle point
+    ``[s_u u, s_v v, 0]``.
+
+    Returns ``(error (N,) m, alpha (N,))``: the 3-D distance (in-plane and out-of-plane).
+    """
+    s = np.asarray(spacing, float)
+    Is, Im, Ie = (np.asarray(x, float) * s for x in (uv_start, uv_mid, uv_end))
+    alpha = np.linalg.norm(Im - Is, axis=1) / np.linalg.norm(Ie - Is, axis=1)
+    d0, d1 = np.asarray(diagonal, float)
+    p_wires = d0 + alpha[:, None] * (d1 - d0)
+    q = np.einsum("nij,nj->ni", R, p_wires) + t
+    seg = np.column_stack([Im, np.zeros(len(Im))])
+    return np.linalg.norm(q - seg, axis=1), alpha
+
+
+def _wrap(a):
+    return (a + np.pi) % (2 * np.pi) - np.pi
+
+
+def pose_spread(R: np.ndarray, t: np.ndarray) -> dict:
+    """Seed 004's hand-eye check: the spread of one fixed target's pose over N views.
+
+    ``R`` (N, 3, 3), ``t`` (N, 3) m: the target's pose in a fixed frame, one per view. Per axis
+    of that frame: ``mean_abs = mean_i |t_i - mean t|`` and ``std = sqrt(mean_i (t_i - mean t)^2)``
+    (m), and the same for roll, pitch, yaw (rad; ``R = Rz(yaw) Ry(pitch) Rx(roll)``, each angle's
+    deviation from the mean rotation's, wrapped to (-pi, pi]). Also ``rotation_rms`` (rad): rms
+    angle of ``R_mean^T R_i``; ``mean_R``, ``mean_t``.
+    """
+    from scipy.spatial.transform import Rotation
+
+    R = np.asarray(R, float)
+    t = np.asarray(t, float)
+    tm = t.mean(axis=0)
+    dt = t - tm
+    rot = Rotation.from_matrix(R)
+    Rm = rot.mean()
+    d = _wrap(rot.as_euler("xyz") - Rm.as_euler("xyz"))
+    d = d - d.mean(axis=0)
+    ang = np.linalg.norm(so3_log(np.swapaxes(Rm.as_matrix(), 0, 1) @ R), axis=1)
+    return {"count": len(t), "mean_t": tm, "mean_R": Rm.as_matrix(),
+            "translation_mean_abs": np.mean(np.abs(dt), axis=0),
+            "translation_std": np.sqrt(np.mean(dt**2, axis=0)),
+            "rpy_mean_abs": np.mean(np.abs(d), axis=0),
+            "rpy_std": np.sqrt(np.mean(d**2, axis=0)),
+            "rotation_rms": float(np.sqrt(np.mean(ang**2)))}
+
+
+def touch_errors(p1: np.ndarray, p2: np.ndarray, centre: np.ndarray | None = None) -> dict:
+    """Seed 003's robot-to-robot check: two pointer tips that touch, both in robot 1's base.
+
+    ``p1, p2`` (N, 3) m: the tips by robot 1's chain and by robot 2's chain through the
+    calibrated ``T_base1_base2``. ``linear = |p2 - p1|`` (m). The Z-axis rotation error: the
+    component of ``p2 - p1`` along the tangent ``z x r / |r|``, ``r`` the tip's horizontal
+    offset from the workspace centre (``centre``, default the mean of ``p1``), divided by
+    ``|r|``: rad, per point; its absolute value's mean and std, and the signed mean (a
+    systematic rotation about z shows as a signed mean equal to that rotation).
+    """
+    p1 = np.asarray(p1, float)
+    p2 = np.asarray(p2, float)
+    c = p1.mean(axis=0) if centre is None else np.asarray(centre, float)
+    e = p2 - p1
+    r = (p1 - c)[:, :2]
+    rn = np.linalg.norm(r, axis=1)
+    tangent = np.column_stack([-r[:, 1], r[:, 0]]) / np.where(rn > 0, rn, 1.0)[:, None]
+    tang = np.sum(e[:, :2] * tangent, axis=1)
+    keep = rn > 1e-9
+    zrot = tang[keep] / rn[keep]
+    lin = np.linalg.norm(e, axis=1)
+    return {"count": len(p1), "linear": lin, "linear_mean": float(np.mean(lin)),
+            "linear_std": float(np.std(lin)), "centre": c,
+            "z_rotation": zrot, "z_rotation_mean": float(np.mean(np.abs(zrot))),
+            "z_rotation_std": float(np.std(np.abs(zrot))),
+            "z_rotation_signed_mean": float(np.mean(zrot)),
+            "tangential_mean": float(np.mean(np.abs(tang)))}
+
+
+def reconstruct_points(R_ref_image, t_ref_image, frame, uv, spacing) -> np.ndarray:
+    """Seed 002's eq. (1): pixels to points, ``p_ref = T_ref_image(frame) [s_u u, s_v v, 0]``.
+
+    ``R_ref_image, t_ref_image`` (F, 3, 3), (F, 3) m: the image pose of each frame (e.g.
+    ``T_tracker_marker_f * T_marker_image``); ``frame`` (M,) int: the frame of each pixel;
+    ``uv`` (M, 2) px; ``spacing`` (2,) m/px. Returns (M, 3) m in the reference frame.
+    """
+    uv = np.asarray(uv, float)
+    s = np.asarray(spacing, float)
+    p_img = np.column_stack([s[0] * uv[:, 0], s[1] * uv[:, 1], np.zeros(len(uv))])
+    R = np.asarray(R_ref_image, float)[frame]
+    return np.einsum("nij,nj->ni", R, p_img) + np.asarray(t_ref_image, float)[frame]
+
+
+def reconstruction_errors(points, mesh, R_ref_mesh, t_ref_mesh, *, icp_max_distance=5e-3,
+                          icp_iterations=50) -> dict:
+    """Seed 002's 3-D reconstruction errors of a point cloud against a CAD mesh.
+
+    ``points`` (M, 3) m in the reference frame (the tracker's, or the robot base's); ``mesh``
+    an open3d ``TriangleMesh`` in its own frame (m); ``T_ref_mesh`` its ground-truth pose.
+
+    - ``localization``: the distance of every point to the mesh placed at its ground-truth pose
+      (the actual displacement of the cloud from the object);
+    - ``representation``: the same after ICP (open3d ``registration_icp``, point-to-plane, from
+      the ground-truth pose, correspondences within ``icp_max_distance``) to points sampled on
+      the mesh: the error of the reconstructed size and shape, blind to any rigid offset.
+
+    Each: ``rmse``, ``mean``, ``std`` (m) and ``count``; also ``icp_fitness``, ``icp_correction``
+    (translation m and rotation rad that ICP added to the ground-truth pose).
+    """
+    import open3d as o3d
+
+    R_mr, t_mr = inverse(np.asarray(R_ref_mesh, float), np.asarray(t_ref_mesh, float))
+    p_mesh = np.asarray(points, float) @ R_mr.T + t_mr  # the cloud in the mesh frame, at truth
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
+
+    def dist(p):
+        d = scene.compute_distance(o3d.core.Tensor(p.astype(np.float32))).numpy().astype(float)
+        return {"count": int(d.size), "rmse": float(np.sqrt(np.mean(d**2))),
+                "mean": float(np.mean(d)), "std": float(np.std(d))}
+
+    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p_mesh))
+    n_target = max(20000, 2 * len(p_mesh))
+    tgt = mesh.sample_points_uniformly(number_of_points=n_target)
+    tgt.estimate_normals()
+    reg = o3d.pipelines.registration.registration_icp(
+        src, tgt, icp_max_distance, np.eye(4),
+        o3d.pipelines.registration.TransformationEstimationPointToPlane(),
+        o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=icp_iterations))
+    T = np.asarray(reg.transformation)
+    p_icp = p_mesh @ T[:3, :3].T + T[:3, 3]
+    return {"localization": dist(p_mesh), "representation": dist(p_icp),
+            "icp_fitness": float(reg.fitness),
+            "icp_correction": {"translation": float(np.linalg.norm(T[:3, 3])),
+                               "rotation": float(np.linalg.norm(so3_log(T[:3, :3])))}}
+
+
+# ================================================================================================
+# result + held-out dataset
+# ================================================================================================
+
+
+def load_result(path) -> dict:
+    """Read a ``factorcal-result/1`` (the file or the folder holding result.yaml)."""
+    import yaml
+
+    path = Path(path)
+    if path.is_dir():
+        path = path / RESULT_FILE
+    if not path.is_file():
+        raise InputError(str(path), "file", "a result.yaml (factorcal-result/1)",
+                         Finding("there is none"))
+    try:
+        doc = yaml.safe_load(path.read_text())
+    except (yaml.YAMLError, UnicodeDecodeError) as e:
+        raise InputError(str(path), "YAML", "a factorcal-result/1 document",
+                         Finding(" ".join(str(e).split())[:80])) from None
+    if not isinstance(doc, dict) or doc.get("format") != "factorcal-result/1":
+        raise InputError(str(path), "format", "'factorcal-result/1'",
+                         doc.get("format") if isinstance(doc, dict) else None)
+    doc["_path"] = str(path)
+    return doc
+
+
+class _Estimates:
+    """The result's estimates in SI, keyed as the dataset needs them."""
+
+    def __init__(self, result: dict, ds):
+        self.file = result.get("_path", RESULT_FILE)
+        unit = result.get("length_unit")
+        if unit not in UNIT_SCALE:
+            raise InputError(self.file, "length_unit", "mm or m", unit)
+        self.unit, self.scale = unit, UNIT_SCALE[unit]
+        transforms = result.get("transforms") or {}
+        self.poses = {}  # edge index -> (R, t) m
+        for e in ds.edges:
+            if e.kind != "unknown":
+                continue
+            entry = transforms.get(e.name)
+            if not isinstance(entry, dict) or "matrix" not in entry:
+                raise InputError(self.file, f"transforms.{e.name}",
+                                 f"the estimate of {e.name}, an unknown edge of the dataset "
+                                 f"{ds.path}", Finding(
+                                     "the result has none (was it calibrated on another cell?)"))
+            M = np.asarray(entry["matrix"], float)
+            R = M[:3, :3]
+            if M.shape != (4, 4) or np.max(np.abs(R.T @ R - np.eye(3))) > ROT_ORTHO_TOL:
+                raise InputError(self.file, f"transforms.{e.name}.matrix",
+                                 "a 4x4 rigid transform (orthonormal rotation)")
+            self.poses[e.index] = (R, M[:3, 3] * self.scale)
+        self.spacing, self.intrinsics, self.points = {}, {}, {}
+        for name, s in ds.sensors.items():
+            if s.kind == "ultrasound":
+                if s.pixel_spacing is not None:
+                    self.spacing[name] = np.asarray(s.pixel_spacing, float)
+                else:
+                    v = (result.get("pixel_spacing") or {}).get(name)
+                    if not isinstance(v, dict) or "value" not in v:
+                        raise InputError(self.file, f"pixel_spacing.{name}",
+                                         f"the estimated pixel spacing of sensor {name!r}",
+                                         Finding("the result has none"))
+                    self.spacing[name] = np.asarray(v["value"], float) * self.scale
+            if s.kind == "camera":
+                if s.intrinsics is not None:
+                    self.intrinsics[name] = np.asarray(s.intrinsics, float)
+                else:
+                    k = (result.get("intrinsics") or {}).get(name)
+                    if not isinstance(k, dict) or "fx" not in k:
+                        raise InputError(self.file, f"intrinsics.{name}",
+                                         f"the estimated intrinsics of camera {name!r}",
+                                         Finding("the result has none"))
+                    d = list(k.get("dist", [])) + [0.0] * 5
+                    self.intrinsics[name] = np.array([k["fx"], k["fy"], k["cx"], k["cy"],
+                                                      *d[:5]], float)
+        for name, g in ds.targets.items():
+            if g.kind == "point":  # the calibrated position, if the result has one
+                v = (result.get("points") or {}).get(name)
+                if isinstance(v, dict) and "value" in v:
+                    self.points[name] = np.asarray(v["value"], float) * self.scale
+
+
+def _chain_frames(graph, chain, start: str) -> list[str]:
+    """Frames visited along a chain from ``start`` (len(chain) + 1 names)."""
+    frames = [start]
+    for i, fwd in chain:
+        e = graph.edge(i)
+        frames.append(e.child if fwd else e.parent)
+    return frames
+
+
+def _chain_pose(graph, chain, t, est: _Estimates):
+    """``T`` along ``chain`` at each time ``t`` (n,): (R (n, 3, 3), p (n, 3)), metres."""
+    n = len(t)
+    R = np.broadcast_to(np.eye(3), (n, 3, 3))
+    p = np.zeros((n, 3))
+    for i, fwd in chain:
+        e = graph.edge(i)
+        if e.kind == "stream":
+            idx = graph.sample_index(i, t)
+            Ri, pi = e.stream.R[idx], e.stream.p[idx]
+        elif e.kind == "known":
+            Ri, pi = np.broadcast_to(e.R, (n, 3, 3)), np.broadcast_to(e.p, (n, 3))
+        else:  # unknown (per_sample chains are refused before)
+            Ri, pi = est.poses[i]
+            Ri, pi = np.broadcast_to(Ri, (n, 3, 3)), np.broadcast_to(pi, (n, 3))
+        if not fwd:
+            Ri, pi = inverse(Ri, pi)
+        R, p = compose(R, p, Ri, pi)
+    return R, p
+
+
+def _row_chains(graph, obs, a: str, b: str):
+    """Split an observation's rows by the streams active at their time; per part the row
+    indices and the chain ``T_a_b`` (InputError when a row's time has no chain)."""
+    active = graph.active_streams(obs.t)
+    if active.shape[1] == 0:
+        patterns, inv = np.zeros((1, 0), bool), np.zeros(len(obs.t), int)
+    else:
+        patterns, inv = np.unique(active, axis=0, return_inverse=True)
+        inv = np.asarray(inv).reshape(-1)
+    for k, pattern in enumerate(patterns):
+        rows = np.flatnonzero(inv == k)
+        streams = tuple(s for s, on in zip(graph.streams, pattern) if on)
+        chain = graph.chain(streams, a, b)
+        if chain is None:
+            raise InputError(obs.file, f"line {int(obs.line[rows[0]])}, column t",
+                             f"samples of every stream joining '{a}' and '{b}' at "
+                             f"t = {obs.t[rows[0]]:.6f} s", Finding("a stream has none"))
+        yield rows, chain
+
+
+def _uses_per_sample(graph, chain) -> bool:
+    return any(graph.edge(i).kind == "per_sample" for i, _ in chain)
+
+
+# --- per observation kind ------------------------------------------------------------------------
+
+
+def _us_point(ds, graph, obs, est, out, skipped):
+    sensor, target = ds.sensors[obs.sensor], ds.targets[obs.target]
+    s = est.spacing[obs.sensor]
+    p = np.empty((len(obs), 3))
+    for rows, chain in _row_chains(graph, obs, target.frame, sensor.frame):
+        if _uses_per_sample(graph, chain):
+            skipped.append((obs, "the chain to the point has a per-sample unknown"))
+            return None
+        R, t = _chain_pose(graph, chain, obs.t[rows], est)  # T_target_image
+        p[rows] = reconstruct_points(R, t, np.arange(len(rows)), obs.uv[rows], s)
+    m = point_reconstruction(p, target.position)
+    m["frame"] = target.frame
+    m["known_point"] = target.position
+    m["calibrated_point"] = est.points.get(obs.target)
+    return m
+
+
+def _us_wire(ds, graph, obs, est, out, skipped):
+    sensor, target = ds.sensors[obs.sensor], ds.targets[obs.target]
+    s = est.spacing[obs.sensor]
+    n = len(obs)
+    R = np.empty((n, 3, 3))
+    t = np.empty((n, 3))
+    for rows, chain in _row_chains(graph, obs, sensor.frame, target.frame):
+        if _uses_per_sample(graph, chain):
+            skipped.append((obs, "the chain to the wires has a per-sample unknown"))
+            return None
+        R[rows], t[rows] = _chain_pose(graph, chain, obs.t[rows], est)  # T_image_wires
+    w = target.wires[obs.wire]
+    e_len, e_px, ok = wire_inplane_errors(R, t, w[:, 0], w[:, 1], obs.uv, s)
+    per_wire = {}
+    for j in np.unique(obs.wire[ok]):
+        sel = ok & (obs.wire == j)
+        per_wire[int(j)] = {**_stats(e_len[sel]), "rms_px": float(np.sqrt(np.mean(e_px[sel]**2))),
+                            "mean_px": float(np.mean(e_px[sel]))}
+    m = {"count": n, "inplane": _stats(e_len[ok]),
+         "inplane_rms_px": float(np.sqrt(np.mean(e_px[ok] ** 2))) if ok.any() else None,
+         "per_wire": per_wire}
+    # PLUS 3-D error: frames where all three wires of an N were detected
+    ticks = np.round(obs.t / 1e-6).astype(np.int64)
+    row_of = {(int(tk), int(j)): k for k, (tk, j) in enumerate(zip(ticks, obs.wire))}
+    errors, per_n = [], {}
+    for first, diag, last, start in n_patterns(target.wires):
+        end = last if start == first else first
+        idx = [(row_of.get((tk, start)), row_of.get((tk, diag)), row_of.get((tk, end)))
+               for tk in np.unique(ticks)]
+        idx = np.array([r for r in idx if None not in r], dtype=int).reshape(-1, 3)
+        if not len(idx):
+            continue
+        e3, _ = nwire_middle_errors(obs.uv[idx[:, 0]], obs.uv[idx[:, 1]], obs.uv[idx[:, 2]], s,
+                                    target.wires[diag], R[idx[:, 1]], t[idx[:, 1]])
+        per_n[f"wires {first}-{last}"] = best_fraction_stats(e3)
+        errors.append(e3)
+    if errors:
+        m["reprojection_3d"] = best_fraction_stats(np.concatenate(errors))
+        m["reprojection_3d_per_pattern"] = per_n
+        m["reprojection_3d_all"] = _stats(np.concatenate(errors))
+    return m
+
+
+def _corner(ds, graph, obs, est, out, skipped):
+    import cv2
+
+    from factorcal.factors import camera_corner
+
+    sensor, target = ds.sensors[obs.sensor], ds.targets[obs.target]
+    K = est.intrinsics[obs.sensor]
+    Kmat = np.array([[K[0], 0, K[2]], [0, K[1], K[3]], [0, 0, 1.0]])
+    pts = target.board_points()
+    R_rb, t_rb, reproj, ref = [], [], [], None
+    for rows, chain in _row_chains(graph, obs, sensor.frame, target.frame):
+        if not chain or graph.edge(chain[-1][0]).kind not in ("unknown", "known") \
+                or _uses_per_sample(graph, chain):
+            skipped.append((obs, "the board is not fixed (its last edge is measured or "
+                                 "per sample): no spread to measure"))
+            return None
+        frames = _chain_frames(graph, chain, sensor.frame)
+        if ref not in (None, frames[-2]):
+            skipped.append((obs, "the board is seen through different frames"))
+            return None
+        ref = frames[-2]
+        ticks = np.round(obs.t[rows] / 1e-6).astype(np.int64)
+        for tk in np.unique(ticks):
+            r = rows[ticks == tk]
+            if len(r) < 4:
+                continue
+            ok, rvec, tvec = cv2.solvePnP(pts[obs.corner[r]], obs.uv[r], Kmat, K[4:],
+                                          flags=cv2.SOLVEPNP_IPPE)
+            if not ok:
+                continue
+            rvec, tvec = cv2.solvePnPRefineLM(pts[obs.corner[r]], obs.uv[r], Kmat, K[4:],
+                                              rvec, tvec)
+            R_cb, t_cb = cv2.Rodrigues(rvec)[0], tvec.reshape(3)
+            tt = obs.t[r[:1]]
+            R_cr, t_cr = _chain_pose(graph, chain[:-1], tt, est)  # T_camera_ref
+            R_rb_i, t_rb_i = compose(*inverse(R_cr[0], t_cr[0]), R_cb, t_cb)
+            R_rb.append(R_rb_i)
+            t_rb.append(t_rb_i)
+        Rc, tc = _chain_pose(graph, chain, obs.t[rows], est)  # T_camera_board, full chain
+        res, _, _, valid = camera_corner.residual(Rc, tc, pts[obs.corner[rows]], obs.uv[rows], K)
+        reproj.append(np.linalg.norm(res[valid], axis=1))
+    if len(R_rb) < 2:
+        skipped.append((obs, "fewer than two views with a board pose"))
+        return None
+    m = pose_spread(np.stack(R_rb), np.stack(t_rb))
+    m["frame"] = ref
+    e = np.concatenate(reproj)
+    m["reprojection_rms_px"] = float(np.sqrt(np.mean(e**2)))  # sqrt(mean |r|^2), as OpenCV
+    m["count_corners"] = int(e.size)
+    return m
+
+
+def _point_pair(ds, graph, obs, est, out, skipped):
+    sensor, target = ds.sensors[obs.sensor], ds.targets[obs.target]
+    c = target.position if target.position is not None else est.points.get(obs.target)
+    if c is None:
+        skipped.append((obs, "the touched point's position is neither given nor estimated"))
+        return None
+    p1 = np.empty((len(obs), 3))
+    p2 = np.empty((len(obs), 3))
+    ref = None
+    for rows, chain in _row_chains(graph, obs, sensor.frame, target.frame):
+        if _uses_per_sample(graph, chain):
+            skipped.append((obs, "the chain between the tips has a per-sample unknown"))
+            return None
+        frames = _chain_frames(graph, chain, sensor.frame)
+        # the reference frame: where the sensor's own robot stream lands (robot 1's base)
+        k = next((j + 1 for j, (i, _) in enumerate(chain) if graph.edge(i).kind == "stream"), 0)
+        if ref not in (None, frames[k]):
+            skipped.append((obs, "the tips are compared in different frames"))
+            return None
+        ref = frames[k]
+        tt = obs.t[rows]
+        R_sr, t_sr = _chain_pose(graph, chain[:k], tt, est)  # T_sensor_ref
+        R_rt, t_rt = _chain_pose(graph, chain[k:], tt, est)  # T_ref_target
+        R_rs, t_rs = inverse(R_sr, t_sr)
+        p1[rows] = np.einsum("nij,j->ni", R_rs, sensor.tip) + t_rs
+        p2[rows] = np.einsum("nij,j->ni", R_rt, c) + t_rt
+    m = touch_errors(p1, p2)
+    m["frame"] = ref
+    return m
+
+
+_HANDLERS = {"us_point": _us_point, "us_wire": _us_wire, "corner": _corner,
+             "point_pair": _point_pair}
+
+
+def _agreements(ds, entries: dict) -> dict:
+    """Boards seen by several cameras in one frame: how far their mean poses are apart."""
+    out = {}
+    by_target: dict = {}
+    for label, (obs, m) in entries.items():
+        if obs.kind == "corner":
+            by_target.setdefault((obs.target, m["frame"]), []).append((obs, m))
+    for (target, frame), items in by_target.items():
+        for k in range(len(items)):
+            for j in range(k + 1, len(items)):
+                (oa, ma), (ob, mb) = items[k], items[j]
+                dR = ma["mean_R"].T @ mb["mean_R"]
+                out[f"{target}:{oa.sensor}|{ob.sensor}"] = {
+                    "kind": "pose_agreement", "frame": frame,
+                    "translation": float(np.linalg.norm(mb["mean_t"] - ma["mean_t"])),
+                    "translation_xyz": mb["mean_t"] - ma["mean_t"],
+                    "rotation": float(np.linalg.norm(so3_log(dR)))}
+    return out
+
+
+# --- conversion to the result's units ------------------------------------------------------------
+
+_LENGTH_KEYS = {"mean", "std", "rms", "max", "precision", "accuracy", "bias", "pre", "known_point",
+                "calibrated_point", "mean_t", "translation_mean_abs", "translation_std",
+                "linear", "linear_mean", "linear_std", "centre", "tangential_mean",
+                "translation", "translation_xyz"}
+_ANGLE_KEYS = {"rpy_mean_abs", "rpy_std", "rotation_rms", "z_rotation", "z_rotation_mean",
+               "z_rotation_std", "z_rotation_signed_mean", "rotation"}
+_DROP = {"mean_R", "pre_list"}
+
+
+def _convert(x, scale, key=None):
+    """SI -> (length unit, deg), recursively; numpy -> plain lists and floats."""
+    if isinstance(x, dict):
+        return {k: _convert(v, scale, k) for k, v in x.items() if k not in _DROP}
+    if x is None or isinstance(x, (str, bool)):
+        return x
+    if isinstance(x, (int, np.integer)) and key in ("count", "used", "count_corners"):
+        return int(x)
+    a = np.asarray(x, float)
+    if key in _LENGTH_KEYS:
+        a = a / scale
+    elif key in _ANGLE_KEYS:
+        a = np.degrees(a)
+    a = np.round(a, 9)
+    return float(a) if a.ndim == 0 else a.tolist()
+
+
+def validate(result, dataset, *, quiet: bool = True) -> dict:
+    """The seeds' validation metrics of a calibration ``result`` on a held-out ``dataset``.
+
+    ``result``: a ``factorcal-result/1`` document (dict, as ``load_result`` returns) or its
+    path; ``dataset``: a loaded ``Dataset`` or its directory, with the same unknown edges
+    (InputError when the result lacks one of the dataset's unknowns, its spacing or intrinsics).
+
+    Returns the ``factorcal-validation/1`` document described in the module docstring:
+    ``metrics[label]`` per observation (label ``sensor/target``), each with ``kind``
+    (``point_reconstruction``, ``nwire``, ``pose_spread``, ``pointer_touch``,
+    ``pose_agreement``), ``unit`` and (where angles appear) ``angle_unit``; ``skipped``.
+    Lengths are in the result's unit, angles in degrees.
+    """
+    from tqdm import tqdm
+
+    from .dataset import load_dataset
+    from .frames import FrameGraph
+
+    if not isinstance(result, dict):
+        result = load_result(result)
+    ds = load_dataset(dataset) if isinstance(dataset, (str, Path)) else dataset
+    est = _Estimates(result, ds)
+    graph = FrameGraph(ds.edges)
+    kinds = {"us_point": "point_reconstruction", "us_wire": "nwire", "corner": "pose_spread",
+             "point_pair": "pointer_touch"}
+    entries, skipped = {}, []
+    for obs in tqdm(ds.observations, disable=quiet, desc="validate"):
+        label = f"{obs.sensor}/{obs.target}"
+        if label in entries:
+            label = f"{label}#{obs.index}"
+        m = _HANDLERS[obs.kind](ds, graph, obs, est, entries, skipped)
+        if m is not None:
+            entries[label] = (obs, {"kind": kinds[obs.kind], "file": obs.file, **m})
+    metrics = {label: m for label, (_, m) in entries.items()}
+    metrics.update(_agreements(ds, entries))
+    doc = {"format": VALIDATION_FORMAT, "length_unit": est.unit, "angle_unit": "deg",
+           "dataset": str(ds.path), "result": result.get("_path"), "metrics": {}}
+    for label, m in metrics.items():
+        e = _convert(m, est.scale)
+        e["unit"] = est.unit
+        if any(k in m for k in _ANGLE_KEYS):
+            e["angle_unit"] = "deg"
+        doc["metrics"][label] = e
+    doc["skipped"] = [{"observation": f"{o.sensor}/{o.target}", "file": o.file, "reason": r}
+                      for o, r in skipped]
+    return doc
+
+
+# ================================================================================================
+# table, file, CLI
+# ================================================================================================
+
+
+def _fmt(x, digits=3):
+    if isinstance(x, list):
+        return "[" + ", ".join(_fmt(v, digits) for v in x) + "]"
+    return f"{x:.{digits}g}" if isinstance(x, float) else str(x)
+
+
+def table_rows(doc: dict) -> list[tuple[str, str, str, str]]:
+    """(observation, metric, value, unit) rows of the headline figures of a validation doc."""
+    u, a = doc["length_unit"], doc["angle_unit"]
+    rows = []
+    for label, m in doc["metrics"].items():
+        k = m["kind"]
+        if k == "point_reconstruction":
+            if "accuracy" in m:
+                rows.append((label, "accuracy ||rms(BXp - c)||", _fmt(m["accuracy"]), u))
+            rows.append((label, "precision ||rms(BXp - mean)||", _fmt(m["precision"]), u))
+            ps = m["pre_stats"]
+            rows.append((label, f"PRE mean ± std (n={ps['count']})",
+                         f"{_fmt(ps['mean'])} ± {_fmt(ps['std'])}", u))
+        elif k == "nwire":
+            if "reprojection_3d" in m:
+                r = m["reprojection_3d"]
+                rows.append((label, f"3-D middle-wire error, best 95 % (n={r['used']})",
+                             f"{_fmt(r['mean'])} ± {_fmt(r['std'])}", u))
+            rows.append((label, "2-D in-plane error mean ± std",
+                         f"{_fmt(m['inplane']['mean'])} ± {_fmt(m['inplane']['std'])}", u))
+            if m.get("inplane_rms_px") is not None:
+                rows.append((label, "2-D in-plane error rms", _fmt(m["inplane_rms_px"]), "px"))
+        elif k == "pose_spread":
+            rows.append((label, f"board in {m['frame']}: |dev| x, y, z (n={m['count']})",
+                         _fmt(m["translation_mean_abs"]), u))
+            rows.append((label, "std x, y, z", _fmt(m["translation_std"]), u))
+            rows.append((label, "|dev| roll, pitch, yaw", _fmt(m["rpy_mean_abs"]), a))
+            rows.append((label, "std roll, pitch, yaw", _fmt(m["rpy_std"]), a))
+            rows.append((label, "held-out reprojection rms", _fmt(m["reprojection_rms_px"]), "px"))
+        elif k == "pointer_touch":
+            rows.append((label, f"linear error mean ± std (n={m['count']})",
+                         f"{_fmt(m['linear_mean'])} ± {_fmt(m['linear_std'])}", u))
+            rows.append((label, "Z-axis rotation error mean ± std",
+                         f"{_fmt(m['z_rotation_mean'])} ± {_fmt(m['z_rotation_std'])}", a))
+        elif k == "pose_agreement":
+            rows.append((label, f"mean board poses apart ({m['frame']})",
+                         f"{_fmt(m['translation'])} / {_fmt(m['rotation'])}", f"{u} / {a}"))
+    return rows
+
+
+def markdown_table(doc: dict) -> str:
+    lines = ["| observation | metric | value | unit |", "|---|---|---|---|"]
+    lines += [f"| {a} | {b} | {c} | {d} |" for a, b, c, d in table_rows(doc)]
+    for s in doc.get("skipped", []):
+        lines.append(f"| {s['observation']} | skipped: {s['reason']} | | |")
+    return "\n".join(lines)
+
+
+def write_validation(doc: dict, path) -> Path:
+    from .files import write_atomic
+    from .result import dump_yaml
+
+    path = Path(path)
+    write_atomic(path, dump_yaml(doc))
+    return path
+
+
+def add_parser(subparsers) -> None:
+    v = subparsers.add_parser("validate", help="the seeds' validation metrics of a result on "
+                              "held-out data (writes validation.yaml)")
+    v.add_argument("result_dir", type=Path, help="folder holding result.yaml (or the file)")
+    v.add_argument("dataset", type=Path, help="held-out dataset with the same unknown edges")
+    v.add_argument("--out", type=Path, help="output file (default RESULT_DIR/validation.yaml)")
+    v.add_argument("--quiet", action="store_true", help="print only the output path")
+
+
+def run(args) -> int:
+    result = load_result(args.result_dir)
+    doc = validate(result, args.dataset, quiet=args.quiet)
+    out = args.out or Path(result["_path"]).parent / VALIDATION_FILE
+    if not args.quiet:
+        print(markdown_table(doc))
+    print(f"validation: {write_validation(doc, out)}")
+    return 0
+
+
+# ================================================================================================
+# held-out split and the seeds' twins
+# ================================================================================================
+
+
+def holdout_split(dataset_dir, calib_dir, valid_dir, every: int = 4) -> tuple[Path, Path]:
+    """Split a dataset by time into a calibration set and a held-out set: every ``every``-th
+    distinct time (of all streams and observations) goes to ``valid_dir``, the rest to
+    ``calib_dir``; dataset.yaml (and truth.yaml) are copied as they are. Rows are filtered in
+    every CSV by their ``t`` (the simulated rigs draw a new truth per seed, so a second seed is
+    no held-out set of the same cell: hold out samples of one recording, as seed 004 did)."""
+    import csv
+    import shutil
+
+    import yaml
+
+    src = Path(dataset_dir)
+    doc = yaml.safe_load((src / "dataset.yaml").read_text())
+    files = [e["stream"] for e in doc["transforms"] if "stream" in e]
+    files += [o["file"] for o in doc.get("observations", [])]
+    tables = {}
+    for f in files:
+        with open(src / f, newline="") as fh:
+            rows = list(csv.reader(fh))
+        tables[f] = (rows[0], rows[1:])
+    ticks = set()
+    for header, rows in tables.values():
+        k = header.index("t")
+        ticks |= {round(float(r[k]) / 1e-6) for r in rows}
+    held = set(sorted(ticks)[::every])
+    outs = []
+    for out, keep in ((Path(calib_dir), lambda tk: tk not in held),
+                      (Path(valid_dir), lambda tk: tk in held)):
+        out.mkdir(parents=True, exist_ok=True)
+        for name in ("dataset.yaml", "truth.yaml"):
+            if (src / name).is_file():
+                shutil.copy(src / name, out / name)
+        for f, (header, rows) in tables.items():
+            k = header.index("t")
+            with open(out / f, "w", newline="") as fh:
+                w = csv.writer(fh)
+                w.writerow(header)
+                w.writerows(r for r in rows if keep(round(float(r[k]) / 1e-6)))
+        outs.append(out)
+    return outs[0], outs[1]
+
+
+def truth_result(truth_path) -> dict:
+    """A ``factorcal-result/1`` document holding a simulated rig's truth (truth.yaml): the
+    validation of the true calibration, the noise floor of every metric."""
+    import yaml
+
+    truth = yaml.safe_load(Path(truth_path).read_text())
+    doc = {"format": "factorcal-result/1", "length_unit": truth["length_unit"],
+           "transforms": {k: {"matrix": v["matrix"]} for k, v in truth["transforms"].items()},
+           "pixel_spacing": {k: {"value": v} for k, v in truth.get("pixel_spacing", {}).items()},
+           "intrinsics": truth.get("intrinsics", {}),
+           "points": {k: {"value": v} for k, v in truth.get("points", {}).items()},
+           "_path": str(truth_path)}
+    return doc
+
+
+def twin_figures(workdir, seed: int = 1) -> dict:
+    """Calibrate each seed twin on 3/4 of a simulated recording and validate on the held-out
+    quarter, with the estimate and with the truth. Returns {rig: (doc_estimate, doc_truth)}."""
+    from factorcal.datasets.rigs import simulate
+
+    from .result import write_result
+    from .solve import calibrate
+
+    sizes = {"bxp": {"n": 65}, "pointer_touch": {"n": 33}, "handeye": {"n": 27},
+             "zphantom_tracked": {"n": 160}, "dual_robot": {"n": 20}}
+    out = {}
+    for rig, kw in sizes.items():
+        d = Path(workdir) / rig
+        simulate(rig, d / "all", seed=seed, **kw)
+        cal, val = holdout_split(d / "all", d / "calib", d / "valid")
+        if rig == "bxp":  # the held-out cross-wire's position is known: accuracy as well
+            _give_point(val, "cross")
+        write_result(calibrate(cal), d / "result")
+        out[rig] = (validate(d / "result", val), validate(truth_result(d / "all" / "truth.yaml"),
+                                                          val))
+    return out
+
+
+def _give_point(dataset_dir, target):
+    """Write a target point's true position (truth.yaml) into a held-out dataset.yaml."""
+    import yaml
+
+    d = Path(dataset_dir)
+    doc = yaml.safe_load((d / "dataset.yaml").read_text())
+    truth = yaml.safe_load((d / "truth.yaml").read_text())
+    doc["targets"][target]["position"] = truth["points"][target]
+    (d / "dataset.yaml").write_text(yaml.safe_dump(doc, sort_keys=False))
+
+
+def _main(argv=None) -> int:
+    import tempfile
+
+    p = argparse.ArgumentParser(prog="python -m factorcal.validate",
+                                description="validation figures of the seed twins")
+    p.add_argument("--seed", type=int, default=1)
+    args = p.parse_args(argv)
+    with tempfile.TemporaryDirectory() as tmp:
+        for rig, (est, tru) in twin_figures(tmp, args.seed).items():
+            print(f"\n### {rig} (seed {args.seed}): calibrated estimate\n")
+            print(markdown_table(est))
+            print(f"\n### {rig}: true transforms (noise floor)\n")
+            print(markdown_table(tru))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(_main())

@@ -1,0 +1,400 @@
+"""Validation metrics on held-out data (DESIGN §8): at the noise floor with the true
+calibration, grown by what geometry predicts with a deliberately wrong one.
+
+Every rig is simulated once and split by time (factorcal.validate.holdout_split): the simulated
+rigs draw a new truth per seed, so a held-out set must come from the same recording, as seed
+004's 15 validation poses did. The true calibration comes from truth.yaml
+(``truth_result``); perturbed ones move one unknown by a known amount.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from scipy.spatial.transform import Rotation
+from scipy.stats import chi2
+
+from factorcal.dataset import load_dataset
+from factorcal.datasets.cad import mockup_mesh, point_noise_m, simulate_sweep
+from factorcal.datasets.rigs import (CORNER_SIGMA_PX, ROBOT_SIGMA, US_SIGMA_ELEVATION_MM,
+                                     US_SIGMA_PX, US_SPACING_MM, simulate)
+from factorcal.lie import so3_exp
+from factorcal.validate import (best_fraction_stats, holdout_split, n_patterns,
+                                nwire_middle_errors, pose_spread, reconstruct_points,
+                                reconstruction_errors, touch_errors, truth_result, validate)
+
+MM = 1e-3
+SEED = 3
+#: Perturbations of the calibration: the seeds' scale of a bad calibration.
+SHIFT_MM = 2.0
+TURN_DEG = 1.0
+#: Probability outside the band a noise-floor figure may fall (each test has a handful).
+BAND_TAIL = 1e-3
+#: A cross term (noise . geometric shift) is bounded by this many of its standard deviations.
+CROSS_SIGMAS = 4.0
+#: The CAD representation error of the true calibration may exceed the first-order point noise
+#: by this factor (ICP residual, surface curvature at the mesh's facets), and a 1 deg or a 2 mm
+#: lateral error must at least multiply it by this (measured 2.8-3.1x over seeds 0-2: the
+#: mock-up is mostly level plate, on which a lateral error does not show).
+CAD_NOISE_FACTOR = 1.5
+CAD_GROWTH_FACTOR = 2.0
+#: Held-out reprojection rms over its prediction: pixel noise (85 % of the variance) over ~500
+#: corners and robot noise shared by each view's corners over 10 views leave a ~2 % std; 5 sigma.
+REPROJECTION_BAND = 0.1
+
+
+def _split(tmp_path_factory, rig, **kw):
+    d = tmp_path_factory.mktemp(rig)
+    simulate(rig, d / "all", seed=SEED, **kw)
+    cal, val = holdout_split(d / "all", d / "calib", d / "valid")
+    return d, cal, val
+
+
+def _move(doc, name, omega_deg=(0, 0, 0), shift_mm=(0, 0, 0)):
+    """A copy of a result with T_name moved on the right: T * [Exp(omega), shift] (child axes)."""
+    out = {**doc, "transforms": dict(doc["transforms"])}
+    M = np.array(doc["transforms"][name]["matrix"], float)
+    D = np.eye(4)
+    D[:3, :3] = so3_exp(np.radians(omega_deg))
+    D[:3, 3] = shift_mm
+    out["transforms"][name] = {"matrix": (M @ D).tolist()}
+    return out
+
+
+def _pose(doc, name):
+    M = np.array(doc["transforms"][name]["matrix"], float)
+    return M[:3, :3], M[:3, 3] * MM
+
+
+def _residual_std(val, res):
+    """Marginal std of every raw residual of a dataset at a result's values (the engine's noise
+    model: measurement and stream noise)."""
+    from factorcal.engine import Problem
+
+    pr = Problem(load_dataset(val))
+    values = {k: _pose(res, k) for k in res["transforms"]}
+    for k, v in res.get("intrinsics", {}).items():
+        values[f"intrinsics/{k}"] = np.array([v["fx"], v["fy"], v["cx"], v["cy"], *v["dist"]])
+    return pr.residual_std(values)[1]
+
+
+def _stream_at(ds, parent, child, t):
+    e = next(e for e in ds.edges if e.parent == parent and e.child == child)
+    idx = np.searchsorted(e.stream.t, t)
+    assert np.allclose(e.stream.t[idx], t)
+    return e.stream.R[idx], e.stream.p[idx]
+
+
+# --- metric functions on exact data ------------------------------------------------------------
+
+
+def test_metric_functions_on_exact_data():
+    # PLUS statistics: the best 95 % of 20 values drop the largest one
+    s = best_fraction_stats(np.r_[np.ones(19), 100.0])
+    assert s["used"] == 19 and s["mean"] == pytest.approx(1.0) and s["std"] == pytest.approx(0)
+    # spread: a board at roll 180 deg (where roll wraps) turned +-a about its x, +-d along z
+    a, d = np.radians(0.5), 1e-3
+    base = Rotation.from_euler("xyz", [np.pi, 0, 0.3])
+    R = np.stack([(base * Rotation.from_euler("x", s * a)).as_matrix() for s in (1, -1, 1, -1)])
+    t = np.array([[0, 0, d], [0, 0, -d], [0, 0, d], [0, 0, -d]], float)
+    m = pose_spread(R, t)
+    assert np.allclose(m["translation_mean_abs"], [0, 0, d])
+    assert np.allclose(m["translation_std"], [0, 0, d])
+    assert m["rpy_mean_abs"][0] == pytest.approx(a, rel=1e-6)
+    assert m["rotation_rms"] == pytest.approx(a, rel=1e-6)
+    # touching tips off by a rotation th about z through the centre: signed z error = sin(th)
+    rng = np.random.default_rng(0)
+    p1 = rng.uniform(-0.2, 0.2, (10, 3))
+    c = p1.mean(axis=0)
+    th = np.radians(1.0)
+    p2 = c + (p1 - c) @ Rotation.from_euler("z", th).as_matrix().T
+    m = touch_errors(p1, p2)
+    assert np.allclose(m["z_rotation"], np.sin(th))
+    assert np.allclose(m["linear"], 2 * np.sin(th / 2) * np.linalg.norm((p1 - c)[:, :2], axis=1))
+    # N wires: noise-free cut points give a zero middle-wire error
+    from factorcal.datasets.rigs import zphantom_wires_mm
+
+    wires = zphantom_wires_mm() * MM
+    pats = n_patterns(wires)
+    assert [p[:3] for p in pats] == [(0, 1, 2), (3, 4, 5), (6, 7, 8)]
+    assert [p[3] for p in pats] == [0, 5, 6]  # the diagonal of the middle layer starts at x=+10
+    s = np.array(US_SPACING_MM) * MM
+    R_iw = np.broadcast_to(np.column_stack([[1, 0, 0], [0, 0, 1], [0, -1, 0]]).T, (5, 3, 3))
+    y = np.linspace(0.01, 0.09, 5)
+    t_iw = -np.einsum("nij,nj->ni", R_iw, np.column_stack([np.full(5, -0.03), y, np.zeros(5)]))
+    first, diag, last, start = pats[1]
+    end = last if start == first else first
+
+    def cut(j):  # pixel where wire j crosses each image plane
+        a = np.einsum("nij,j->ni", R_iw, wires[j, 0]) + t_iw
+        b = np.einsum("nij,j->ni", R_iw, wires[j, 1]) + t_iw
+        q = a + (a[:, 2] / (a[:, 2] - b[:, 2]))[:, None] * (b - a)
+        return q[:, :2] / s
+
+    e, alpha = nwire_middle_errors(cut(start), cut(diag), cut(end), s, wires[diag], R_iw, t_iw)
+    assert np.allclose(e, 0, atol=1e-12) and np.allclose(alpha, y / 0.1)
+
+
+# --- seed 004: point reconstruction --------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def bxp(tmp_path_factory):
+    d, cal, val = _split(tmp_path_factory, "bxp", n=80)
+    truth = yaml.safe_load((d / "all" / "truth.yaml").read_text())
+    doc = yaml.safe_load((val / "dataset.yaml").read_text())
+    doc["targets"]["cross"]["position"] = truth["points"]["cross"]  # known: accuracy too
+    (val / "dataset.yaml").write_text(yaml.safe_dump(doc, sort_keys=False))
+    return d, cal, val, truth_result(d / "all" / "truth.yaml")
+
+
+def _bxp_points(val, res, shift_mm=(0, 0, 0), omega_deg=(0, 0, 0)):
+    """B_i X p_i computed here, independently of factorcal.validate, with X moved."""
+    ds = load_dataset(val)
+    obs = ds.observations[0]
+    R_bf, t_bf = _stream_at(ds, "base", "flange", obs.t)
+    R_fi, t_fi = _pose(res, "T_flange_image")
+    s = np.array(res["pixel_spacing"]["us"]["value"]) * MM
+    p = np.column_stack([obs.uv * s, np.zeros(len(obs))])
+    p = p @ so3_exp(np.radians(omega_deg)).T + np.asarray(shift_mm) * MM
+    p_f = p @ R_fi.T + t_fi
+    return np.einsum("nij,nj->ni", R_bf, p_f) + t_bf, ds.targets["cross"].position
+
+
+def test_point_reconstruction_noise_floor_and_perturbed(bxp):
+    d, cal, val, res = bxp
+    m = validate(res, val)["metrics"]["us/cross"]
+    n = m["count"]
+    # noise floor: elevation offset of the fiducial, pixel noise, robot noise at the lever
+    lever = np.linalg.norm(_pose(res, "T_flange_image")[1]) + 0.05
+    sig_el = US_SIGMA_ELEVATION_MM
+    sig_all2 = (sig_el**2 + 2 * (US_SIGMA_PX * max(US_SPACING_MM)) ** 2
+                + 3 * ROBOT_SIGMA["translation"] ** 2
+                + 3 * (np.radians(ROBOT_SIGMA["rotation_deg"]) * lever / MM) ** 2)
+    lo = sig_el * np.sqrt(chi2.ppf(BAND_TAIL, n - 1) / n)
+    hi = np.sqrt(sig_all2 * chi2.ppf(1 - BAND_TAIL, n - 1) / (n - 1))
+    assert lo < m["precision"] < hi
+    assert lo < m["accuracy"] < hi * np.sqrt((n - 1) / n + 1.0)
+    # the PRE list is |p_i - c| and its rms is the accuracy
+    assert np.sqrt(np.mean(np.square(m["pre"]))) == pytest.approx(m["accuracy"], rel=1e-6)
+    for shift, omega in (((SHIFT_MM, 0, 0), (0, 0, 0)), ((0, 0, 0), (0, 0, TURN_DEG))):
+        bad = _move(res, "T_flange_image", omega, shift)
+        mb = validate(bad, val)["metrics"]["us/cross"]
+        p, c = _bxp_points(val, res, shift, omega)
+        acc = np.linalg.norm(np.sqrt(np.mean((p - c) ** 2, axis=0))) / MM
+        prec = np.linalg.norm(np.std(p, axis=0)) / MM
+        assert mb["accuracy"] == pytest.approx(acc, rel=1e-6)
+        assert mb["precision"] == pytest.approx(prec, rel=1e-6)
+        # and the growth is the geometric shift: |R_i X dp| added in quadrature
+        p0, _ = _bxp_points(val, res)
+        g = np.sqrt(np.mean(np.sum((p - p0) ** 2, axis=1))) / MM
+        cross = CROSS_SIGMAS * 2 * g * np.sqrt(sig_all2 / n)
+        assert abs(mb["accuracy"] ** 2 - m["accuracy"] ** 2 - g**2) < cross
+        assert mb["accuracy"] > m["accuracy"] + 0.3 * g
+
+
+def test_calibrated_bxp_on_held_out_is_near_the_truth(bxp, tmp_path):
+    """Calibrate on the calibration part, validate on the held-out one: a correct calibration
+    is within its own uncertainty of the truth, so its held-out figures sit near the floor."""
+    from factorcal.result import write_result
+    from factorcal.solve import calibrate
+
+    d, cal, val, res = bxp
+    write_result(calibrate(cal), tmp_path)
+    est = validate(tmp_path, val)["metrics"]["us/cross"]
+    floor = validate(res, val)["metrics"]["us/cross"]
+    assert est["precision"] < 1.3 * floor["precision"]
+    assert est["accuracy"] < 1.3 * floor["accuracy"] + 0.1
+    # the held-out cross-wire's known position vs the one calibrated with it
+    assert np.linalg.norm(np.subtract(est["calibrated_point"], est["known_point"])) < 1.0
+
+
+# --- PLUS N-wire errors ------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def zph(tmp_path_factory):
+    d, cal, val = _split(tmp_path_factory, "zphantom_tracked", n=120)
+    return d, cal, val, truth_result(d / "all" / "truth.yaml")
+
+
+def test_nwire_errors_noise_floor_and_perturbed(zph):
+    d, cal, val, res = zph
+    name = "T_probe_marker_image"
+    m = validate(res, val)["metrics"]["us/zph"]
+    # noise floor: two tracked markers (0.09 mm, 0.05 deg at ~0.15 m) and 0.5 px
+    assert m["reprojection_3d"]["mean"] < 0.6 and m["inplane"]["mean"] < 0.4
+    assert m["reprojection_3d"]["used"] == int(np.floor(0.95 * m["reprojection_3d"]["count"]))
+    assert len(m["per_wire"]) == 9
+    # a 2 mm in-plane shift of the image frame moves every cut point by exactly 2 mm
+    mb = validate(_move(res, name, shift_mm=(SHIFT_MM, 0, 0)), val)["metrics"]["us/zph"]
+    noise = m["inplane"]["rms"]
+    assert abs(mb["inplane"]["mean"] - SHIFT_MM) < noise**2 / SHIFT_MM + 0.05
+    assert abs(mb["reprojection_3d"]["mean"] - SHIFT_MM) < m["reprojection_3d_all"]["rms"]
+    # a 1 deg turn about the image normal: each in-plane point moves by th |q|
+    ds = load_dataset(val)
+    obs = ds.observations[0]
+    s = np.array(res["pixel_spacing"]["us"]["value"])
+    q = np.linalg.norm(obs.uv * s, axis=1)
+    g_rms = np.radians(TURN_DEG) * np.sqrt(np.mean(q**2))
+    mb = validate(_move(res, name, omega_deg=(0, 0, TURN_DEG)), val)["metrics"]["us/zph"]
+    cross = CROSS_SIGMAS * 2 * g_rms * noise / np.sqrt(len(obs))
+    assert abs(mb["inplane"]["rms"] ** 2 - noise**2 - g_rms**2) < cross + 0.02 * g_rms**2
+
+
+# --- seed 004: hand-eye spread --------------------------------------------------------------------
+
+
+def test_handeye_spread_noise_floor_and_perturbed(tmp_path_factory):
+    d, cal, val = _split(tmp_path_factory, "handeye", n=40)
+    res = truth_result(d / "all" / "truth.yaml")
+    m = validate(res, val)["metrics"]["cam/board"]
+    assert m["frame"] == "base" and m["count"] == 10
+    # noise floor: the held-out reprojection rms is what the engine's noise model predicts
+    # (0.3 px corners and the robot's noise at the camera), sqrt(2) per-axis for a 2-D length
+    pred = np.sqrt(2 * np.mean(_residual_std(val, res) ** 2))
+    assert abs(m["reprojection_rms_px"] / pred - 1) < REPROJECTION_BAND
+    assert pred > np.sqrt(2) * CORNER_SIGMA_PX
+    assert max(m["translation_std"]) < 1.0 and max(m["rpy_std"]) < 0.3
+    # a 2 mm shift of the camera moves the board (in the base) by R_base_camera_i d per view
+    ds = load_dataset(val)
+    views = np.unique(ds.observations[0].t)
+    R_bf, _ = _stream_at(ds, "base", "flange", views)
+    R_fc, _ = _pose(res, "T_flange_camera")
+    g = np.einsum("nij,j->ni", R_bf @ R_fc, [SHIFT_MM, 0, 0])
+    g_var = np.sum(np.var(g, axis=0))
+    mb = validate(_move(res, "T_flange_camera", shift_mm=(SHIFT_MM, 0, 0)), val)
+    mb = mb["metrics"]["cam/board"]
+    var0 = np.sum(np.square(m["translation_std"]))
+    var1 = np.sum(np.square(mb["translation_std"]))
+    cross = CROSS_SIGMAS * 2 * np.sqrt(g_var * var0 / len(views))
+    assert abs(var1 - var0 - g_var) < cross
+    # a 1 deg turn of the camera turns the board by R_base_camera_i omega per view
+    w = np.einsum("nij,j->ni", R_bf @ R_fc, [0, 0, TURN_DEG])
+    w_var = np.sum(np.var(w, axis=0))
+    mb = validate(_move(res, "T_flange_camera", omega_deg=(0, 0, TURN_DEG)), val)
+    r1 = mb["metrics"]["cam/board"]["rotation_rms"]
+    cross = CROSS_SIGMAS * 2 * np.sqrt(w_var) * m["rotation_rms"] / np.sqrt(len(views))
+    assert abs(r1**2 - m["rotation_rms"] ** 2 - w_var) < cross + 0.05 * w_var
+
+
+# --- seed 003: dual robot --------------------------------------------------------------------------
+
+
+def test_pointer_touch_noise_floor_and_perturbed(tmp_path_factory):
+    d, cal, val = _split(tmp_path_factory, "pointer_touch", n=60)
+    res = truth_result(d / "all" / "truth.yaml")
+    m = validate(res, val)["metrics"]["pointer1/tip2"]
+    assert m["frame"] == "base1" and m["count"] == 15
+    # noise floor: contact tolerance 0.1 mm and two robots' noise at ~0.1 m levers
+    sig = np.sqrt(0.1**2 + 2 * ROBOT_SIGMA["translation"] ** 2
+                  + 2 * (np.radians(ROBOT_SIGMA["rotation_deg"]) * 120) ** 2)
+    rms = np.sqrt(np.mean(np.square(m["linear"])))
+    band = sig * np.sqrt(chi2.ppf([BAND_TAIL, 1 - BAND_TAIL], 3 * m["count"]) / m["count"])
+    assert band[0] < rms < band[1]
+    # robot 2 turned 1 deg about z through the workspace centre: Z error = sin(1 deg)
+    ds = load_dataset(val)
+    obs = ds.observations[0]
+    R1, t1 = _stream_at(ds, "base1", "flange1", obs.t)
+    p1 = np.einsum("nij,j->ni", R1, ds.sensors["pointer1"].tip) + t1
+    c = p1.mean(axis=0)
+    th = np.radians(TURN_DEG)
+    M = np.array(res["transforms"]["T_base1_base2"]["matrix"], float)
+    Tc = np.eye(4)
+    Tc[:3, 3] = c / MM
+    Rz = np.eye(4)
+    Rz[:3, :3] = Rotation.from_euler("z", th).as_matrix()
+    bad = {**res, "transforms": {"T_base1_base2": {"matrix": (Tc @ Rz @ np.linalg.inv(Tc) @ M)
+                                                   .tolist()}}}
+    mb = validate(bad, val)["metrics"]["pointer1/tip2"]
+    z_noise = np.std(m["z_rotation"])
+    assert abs(mb["z_rotation_signed_mean"] - np.degrees(np.sin(th))) < \
+        CROSS_SIGMAS * z_noise / np.sqrt(m["count"]) + 1e-3
+    g = 2 * np.sin(th / 2) * np.linalg.norm((p1 - c)[:, :2], axis=1) / MM
+    assert abs(mb["linear_mean"] - np.mean(g)) < CROSS_SIGMAS * sig / np.sqrt(m["count"]) + \
+        sig**2 / np.min(g)
+    # a 2 mm shift of base2: every tip pair 2 mm apart
+    mb = validate(_move(res, "T_base1_base2", shift_mm=(SHIFT_MM, 0, 0)), val)
+    lin = mb["metrics"]["pointer1/tip2"]["linear_mean"]
+    assert abs(lin - SHIFT_MM) < CROSS_SIGMAS * sig / np.sqrt(m["count"]) + sig**2 / SHIFT_MM
+
+
+def test_dual_robot_boards_agree_and_a_wrong_base_shows(tmp_path_factory):
+    d, cal, val = _split(tmp_path_factory, "dual_robot", n=20)
+    res = truth_result(d / "all" / "truth.yaml")
+    a = validate(res, val)["metrics"]["board:cam1|cam2"]
+    assert a["frame"] == "base1" and a["translation"] < 1.0 and a["rotation"] < 0.3
+    bad = _move(res, "T_base1_base2", shift_mm=(0, 0, SHIFT_MM))
+    b = validate(bad, val)["metrics"]["board:cam1|cam2"]
+    # base2 moved 2 mm along its z: the board seen by robot 2 moves 2 mm in base1
+    assert abs(b["translation"] - SHIFT_MM) < a["translation"] + 1e-6
+
+
+# --- seed 002: 3-D reconstruction of the CAD mock-up ---------------------------------------------
+
+
+def test_cad_reconstruction_true_vs_perturbed():
+    rng = np.random.default_rng(SEED)
+    R_mi = Rotation.from_euler("xyz", [90, 2, -3], degrees=True).as_matrix()
+    t_mi = np.array([-0.03, 0.002, 0.12]) + rng.normal(size=3) * 0.002
+    s = np.array(US_SPACING_MM) * MM
+    sw = simulate_sweep(R_mi, t_mi, s, seed=SEED)
+    mesh = mockup_mesh()
+    noise = point_noise_m(sw)
+
+    def errors(R, t):
+        R_ti, t_ti = sw.R_tracker_marker @ R, np.einsum("nij,j->ni", sw.R_tracker_marker, t) \
+            + sw.t_tracker_marker
+        p = reconstruct_points(R_ti, t_ti, sw.frame, sw.uv, s)
+        return reconstruction_errors(p, mesh, sw.R_tracker_mockup, sw.t_tracker_mockup)
+
+    true = errors(R_mi, t_mi)
+    assert true["representation"]["rmse"] < CAD_NOISE_FACTOR * noise
+    assert true["localization"]["rmse"] < CAD_NOISE_FACTOR * noise
+    turned = errors(R_mi @ so3_exp(np.radians([0, 0, TURN_DEG])), t_mi)
+    assert turned["representation"]["rmse"] > CAD_GROWTH_FACTOR * true["representation"]["rmse"]
+    # 2 mm along the image's x: the passes back (probe turned) move the other way, 4 mm apart
+    lateral = errors(R_mi, t_mi + R_mi @ [SHIFT_MM * MM, 0, 0])
+    assert lateral["representation"]["rmse"] > CAD_GROWTH_FACTOR * true["representation"]["rmse"]
+    # 2 mm along the image's depth axis: the cloud moves 2 mm down onto (mostly level) faces;
+    # localization sees it, the representation error (after ICP) does not: a rigid offset
+    shifted = errors(R_mi, t_mi + R_mi @ [0, SHIFT_MM * MM, 0])
+    assert 0.75 * SHIFT_MM * MM < shifted["localization"]["rmse"] < 1.05 * SHIFT_MM * MM
+    assert shifted["representation"]["rmse"] < CAD_NOISE_FACTOR * noise
+
+
+# --- the CLI ------------------------------------------------------------------------------------
+
+
+def run_cli(*args):
+    return subprocess.run([sys.executable, "-m", "factorcal", *map(str, args)],
+                          capture_output=True, text=True)
+
+
+def test_cli_writes_validation_yaml_and_refuses_a_mismatch(bxp, tmp_path):
+    d, cal, val, res = bxp
+    (tmp_path / "res").mkdir()
+    doc = {k: v for k, v in res.items() if k != "_path"}
+    (tmp_path / "res" / "result.yaml").write_text(yaml.safe_dump(doc))
+    out = tmp_path / "v" / "validation.yaml"
+    p = run_cli("validate", tmp_path / "res", val, "--out", out)
+    assert p.returncode == 0, p.stderr
+    assert "| us/cross | precision" in p.stdout
+    v = yaml.safe_load(out.read_text())
+    assert v["format"] == "factorcal-validation/1" and v["length_unit"] == "mm"
+    ref = validate(res, val)["metrics"]["us/cross"]
+    assert v["metrics"]["us/cross"]["precision"] == pytest.approx(ref["precision"])
+    assert v["metrics"]["us/cross"]["unit"] == "mm"
+    # a held-out dataset of another cell: exit 2, one line naming the missing unknown
+    other = tmp_path / "other"
+    simulate("pointer_touch", other, seed=1)
+    p = run_cli("validate", tmp_path / "res", other)
+    assert p.returncode == 2
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and "transforms.T_base1_base2" in lines[0]
+    assert not (tmp_path / "res" / "validation.yaml").exists()
