@@ -68,7 +68,7 @@ VALIDATION_FILE = "validation.yaml"
 PLUS_BEST_FRACTION = 0.95
 #: Two wires of an N are parallel when the sine of their angle is below this.
 PARALLEL_SIN_MAX = 1e-6
-#: An N's diagonal must start and end on its two parallel wires (within this, metres).
+#: An N's three wires must lie in one plane (within this, metres).
 ON_WIRE_TOL_M = 1e-6
 #: A rotation matrix read from result.yaml may be off orthonormal by this much.
 ROT_ORTHO_TOL = 1e-6
@@ -141,11 +141,11 @@ def wire_inplane_errors(R, t, a, b, uv, spacing):
     return e_len, np.linalg.norm(r_px, axis=1), ok
 
 
-def n_patterns(wires: np.ndarray) -> list[tuple[int, int, int, int]]:
+def n_patterns(wires: np.ndarray) -> list[tuple[int, int, int]]:
     """The N patterns of a wire target (W, 2, 3): consecutive triples ``(i, i+1, i+2)`` whose
-    first and last wires are parallel, the middle one is not, and the middle (diagonal) wire
-    starts on one parallel wire and ends on the other. Returns ``(first, diagonal, last, start)``
-    with ``start`` the parallel wire on which the diagonal's first end point lies."""
+    first and last wires are parallel, the middle (diagonal) one is not, and all three lie in
+    one plane (within ``ON_WIRE_TOL_M``). The diagonal need not end on the parallel wires
+    (fCal 2.0's do not)."""
     out = []
     for i in range(0, len(wires) - 2, 3):
         w1, w2, w3 = wires[i], wires[i + 1], wires[i + 2]
@@ -154,38 +154,42 @@ def n_patterns(wires: np.ndarray) -> list[tuple[int, int, int, int]]:
         if np.linalg.norm(np.cross(d1, d3)) > PARALLEL_SIN_MAX or \
                 np.linalg.norm(np.cross(d1, d2)) < PARALLEL_SIN_MAX:
             continue
-
-        def dist(p, w, d):
-            v = p - w[0]
-            return float(np.linalg.norm(v - (v @ d) * d))
-
-        if dist(w2[0], w1, d1) < ON_WIRE_TOL_M and dist(w2[1], w3, d3) < ON_WIRE_TOL_M:
-            out.append((i, i + 1, i + 2, i))
-        elif dist(w2[0], w3, d3) < ON_WIRE_TOL_M and dist(w2[1], w1, d1) < ON_WIRE_TOL_M:
-            out.append((i, i + 1, i + 2, i + 2))
+        n = np.cross(d1, d2)
+        n /= np.linalg.norm(n)
+        if max(abs((p - w1[0]) @ n) for p in (*w2, *w3)) < ON_WIRE_TOL_M:
+            out.append((i, i + 1, i + 2))
     return out
 
 
-def nwire_middle_errors(uv_start, uv_mid, uv_end, spacing, diagonal, R, t):
+def nwire_middle_errors(uv_first, uv_mid, uv_last, spacing, pattern, R, t):
     """PLUS's 3-D reprojection error of the middle wire of one N pattern, per frame.
 
-    ``uv_start, uv_mid, uv_end`` (N, 2) px: the detected points of the parallel wire that the
-    diagonal starts on, of the diagonal, of the other parallel wire; ``spacing`` (2,) m/px;
-    ``diagonal`` (2, 3): the diagonal's end points in the wires frame (m), start first;
-    ``R, t``: ``T_image_wires`` per frame. Similar triangles (seed 002 eq. 3-4) place the middle
-    point on the diagonal at ``alpha = |I_s I_m| / |I_s I_e|`` (distances in the image plane,
-    metres); it is mapped into the image frame and compared with the detected middle point
-    ``[s_u u, s_v v, 0]``.
+    ``uv_first, uv_mid, uv_last`` (N, 2) px: the detected points of the first parallel wire, of
+    the diagonal, of the other parallel wire; ``spacing`` (2,) m/px; ``pattern`` (3, 2, 3): the
+    three wires (first, diagonal, last) in the wires frame, m; ``R, t``: ``T_image_wires`` per
+    frame. Similar triangles (seed 002 eq. 3-4): the image line crosses the N from the first
+    wire to the last, so the middle point sits at the fraction ``alpha = |I_1 I_2| / |I_1 I_3|``
+    (image-plane distances, metres) of the way across; the point of the diagonal that far
+    across is the middle-wire position. It is mapped into the image frame and compared with the
+    detected middle point ``[s_u u, s_v v, 0]``.
 
     Returns ``(error (N,) m, alpha (N,))``: the 3-D distance (in-plane and out-of-plane).
     """
     s = np.asarray(spacing, float)
-    Is, Im, Ie = (np.asarray(x, float) * s for x in (uv_start, uv_mid, uv_end))
-    alpha = np.linalg.norm(Im - Is, axis=1) / np.linalg.norm(Ie - Is, axis=1)
-    d0, d1 = np.asarray(diagonal, float)
-    p_wires = d0 + alpha[:, None] * (d1 - d0)
+    I1, I2, I3 = (np.asarray(x, float) * s for x in (uv_first, uv_mid, uv_last))
+    alpha = np.linalg.norm(I2 - I1, axis=1) / np.linalg.norm(I3 - I1, axis=1)
+    w1, w2, w3 = np.asarray(pattern, float)
+    u = (w1[1] - w1[0]) / np.linalg.norm(w1[1] - w1[0])
+    across = (w3[0] - w1[0]) - ((w3[0] - w1[0]) @ u) * u  # from wire 1 to wire 3, normal to u
+
+    def frac(p):  # how far across the N a point is: 0 on the first wire, 1 on the last
+        return (p - w1[0]) @ across / (across @ across)
+
+    c0, c1 = frac(w2[0]), frac(w2[1])
+    lam = (alpha - c0) / (c1 - c0)
+    p_wires = w2[0] + lam[:, None] * (w2[1] - w2[0])
     q = np.einsum("nij,nj->ni", R, p_wires) + t
-    seg = np.column_stack([Im, np.zeros(len(Im))])
+    seg = np.column_stack([I2, np.zeros(len(I2))])
     return np.linalg.norm(q - seg, axis=1), alpha
 
 
@@ -294,6 +298,7 @@ def reconstruction_errors(points, mesh, R_ref_mesh, t_ref_mesh, *, icp_max_dista
 
     src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p_mesh))
     n_target = max(20000, 2 * len(p_mesh))
+    o3d.utility.random.seed(0)  # the same target sample every call: reproducible figures
     tgt = mesh.sample_points_uniformly(number_of_points=n_target)
     tgt.estimate_normals()
     reg = o3d.pipelines.registration.registration_icp(
@@ -306,6 +311,31 @@ def reconstruction_errors(points, mesh, R_ref_mesh, t_ref_mesh, *, icp_max_dista
             "icp_fitness": float(reg.fitness),
             "icp_correction": {"translation": float(np.linalg.norm(T[:3, 3])),
                                "rotation": float(np.linalg.norm(so3_log(T[:3, :3])))}}
+
+
+def validate_reconstruction(result, sweep, mesh=None, *, edge: str = "T_probe_marker_image",
+                            sensor: str = "us") -> dict:
+    """Seed 002's reconstruction check of a calibration ``result`` on a tracked sweep over the
+    CAD mock-up (``factorcal.datasets.cad.simulate_sweep``): the cloud by eq. (1) with the
+    result's ``edge`` (``T_marker_image``) and spacing of ``sensor``, then
+    ``reconstruction_errors`` against the mock-up at its true pose. Lengths in the result's
+    unit, angles in degrees: ``{localization: {rmse, mean, std, count}, representation: {...},
+    icp_fitness, icp_correction: {translation, rotation}, unit, angle_unit}``."""
+    from factorcal.datasets.cad import mockup_mesh
+
+    if not isinstance(result, dict):
+        result = load_result(result)
+    scale = UNIT_SCALE[result["length_unit"]]
+    M = np.asarray(result["transforms"][edge]["matrix"], float)
+    s = np.asarray(result["pixel_spacing"][sensor]["value"], float) * scale
+    R_ti, t_ti = compose(sweep.R_tracker_marker, sweep.t_tracker_marker, M[:3, :3],
+                         M[:3, 3] * scale)
+    p = reconstruct_points(R_ti, t_ti, sweep.frame, sweep.uv, s)
+    e = reconstruction_errors(p, mockup_mesh() if mesh is None else mesh,
+                              sweep.R_tracker_mockup, sweep.t_tracker_mockup)
+    out = _convert(e, scale)
+    out.update(unit=result["length_unit"], angle_unit="deg")
+    return out
 
 
 # ================================================================================================
@@ -491,15 +521,15 @@ def _us_wire(ds, graph, obs, est, out, skipped):
     ticks = np.round(obs.t / 1e-6).astype(np.int64)
     row_of = {(int(tk), int(j)): k for k, (tk, j) in enumerate(zip(ticks, obs.wire))}
     errors, per_n = [], {}
-    for first, diag, last, start in n_patterns(target.wires):
-        end = last if start == first else first
-        idx = [(row_of.get((tk, start)), row_of.get((tk, diag)), row_of.get((tk, end)))
+    for first, diag, last in n_patterns(target.wires):
+        idx = [(row_of.get((tk, first)), row_of.get((tk, diag)), row_of.get((tk, last)))
                for tk in np.unique(ticks)]
         idx = np.array([r for r in idx if None not in r], dtype=int).reshape(-1, 3)
         if not len(idx):
             continue
         e3, _ = nwire_middle_errors(obs.uv[idx[:, 0]], obs.uv[idx[:, 1]], obs.uv[idx[:, 2]], s,
-                                    target.wires[diag], R[idx[:, 1]], t[idx[:, 1]])
+                                    target.wires[[first, diag, last]], R[idx[:, 1]],
+                                    t[idx[:, 1]])
         per_n[f"wires {first}-{last}"] = best_fraction_stats(e3)
         errors.append(e3)
     if errors:
@@ -618,7 +648,7 @@ def _agreements(ds, entries: dict) -> dict:
 
 # --- conversion to the result's units ------------------------------------------------------------
 
-_LENGTH_KEYS = {"mean", "std", "rms", "max", "precision", "accuracy", "bias", "pre", "known_point",
+_LENGTH_KEYS = {"mean", "std", "rms", "rmse", "max", "precision", "accuracy", "bias", "pre", "known_point",
                 "calibrated_point", "mean_t", "translation_mean_abs", "translation_std",
                 "linear", "linear_mean", "linear_std", "centre", "tangential_mean",
                 "translation", "translation_xyz"}
@@ -787,7 +817,8 @@ def run(args) -> int:
 def holdout_split(dataset_dir, calib_dir, valid_dir, every: int = 4) -> tuple[Path, Path]:
     """Split a dataset by time into a calibration set and a held-out set: every ``every``-th
     distinct time (of all streams and observations) goes to ``valid_dir``, the rest to
-    ``calib_dir``; dataset.yaml (and truth.yaml) are copied as they are. Rows are filtered in
+    ``calib_dir``; dataset.yaml (less ``images:`` once there are observations) and truth.yaml
+    are copied. Rows are filtered in
     every CSV by their ``t`` (the simulated rigs draw a new truth per seed, so a second seed is
     no held-out set of the same cell: hold out samples of one recording, as seed 004 did)."""
     import csv
@@ -813,9 +844,12 @@ def holdout_split(dataset_dir, calib_dir, valid_dir, every: int = 4) -> tuple[Pa
     for out, keep in ((Path(calib_dir), lambda tk: tk not in held),
                       (Path(valid_dir), lambda tk: tk in held)):
         out.mkdir(parents=True, exist_ok=True)
-        for name in ("dataset.yaml", "truth.yaml"):
-            if (src / name).is_file():
-                shutil.copy(src / name, out / name)
+        if (src / "truth.yaml").is_file():
+            shutil.copy(src / "truth.yaml", out / "truth.yaml")
+        # the raw images stay behind: both parts carry the observations segmented from them
+        (out / "dataset.yaml").write_text(yaml.safe_dump(
+            {k: v for k, v in doc.items() if not (k == "images" and doc.get("observations"))},
+            sort_keys=False))
         for f, (header, rows) in tables.items():
             k = header.index("t")
             with open(out / f, "w", newline="") as fh:
@@ -859,8 +893,16 @@ def twin_figures(workdir, seed: int = 1) -> dict:
         if rig == "bxp":  # the held-out cross-wire's position is known: accuracy as well
             _give_point(val, "cross")
         write_result(calibrate(cal), d / "result")
-        out[rig] = (validate(d / "result", val), validate(truth_result(d / "all" / "truth.yaml"),
-                                                          val))
+        truth = truth_result(d / "all" / "truth.yaml")
+        out[rig] = (validate(d / "result", val), validate(truth, val))
+        if rig == "zphantom_tracked":  # seed 002: reconstruct the mock-up with the Z calibration
+            from factorcal.datasets.cad import simulate_sweep
+
+            M = np.asarray(truth["transforms"]["T_probe_marker_image"]["matrix"], float)
+            spacing = np.asarray(truth["pixel_spacing"]["us"]["value"]) * 1e-3
+            sweep = simulate_sweep(M[:3, :3], M[:3, 3] * 1e-3, spacing, seed=seed)
+            out["mockup"] = (validate_reconstruction(load_result(d / "result"), sweep),
+                             validate_reconstruction(truth, sweep))
     return out
 
 
@@ -884,6 +926,15 @@ def _main(argv=None) -> int:
     args = p.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
         for rig, (est, tru) in twin_figures(tmp, args.seed).items():
+            if rig == "mockup":
+                print(f"\n### seed 002 mock-up, Z-phantom calibration (seed {args.seed})\n")
+                print("| calibration | localization RMSE / mean / std | representation RMSE / "
+                      "mean / std | unit |\n|---|---|---|---|")
+                for name, e in (("estimate", est), ("truth", tru)):
+                    lo, re = e["localization"], e["representation"]
+                    print(f"| {name} | {lo['rmse']:.3f} / {lo['mean']:.3f} / {lo['std']:.3f} | "
+                          f"{re['rmse']:.3f} / {re['mean']:.3f} / {re['std']:.3f} | {e['unit']} |")
+                continue
             print(f"\n### {rig} (seed {args.seed}): calibrated estimate\n")
             print(markdown_table(est))
             print(f"\n### {rig}: true transforms (noise floor)\n")

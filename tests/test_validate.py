@@ -26,7 +26,8 @@ from factorcal.datasets.rigs import (CORNER_SIGMA_PX, ROBOT_SIGMA, US_SIGMA_ELEV
 from factorcal.lie import so3_exp
 from factorcal.validate import (best_fraction_stats, holdout_split, n_patterns,
                                 nwire_middle_errors, pose_spread, reconstruct_points,
-                                reconstruction_errors, touch_errors, truth_result, validate)
+                                reconstruction_errors, touch_errors, truth_result, validate,
+                                validate_reconstruction)
 
 MM = 1e-3
 SEED = 3
@@ -121,14 +122,12 @@ def test_metric_functions_on_exact_data():
 
     wires = zphantom_wires_mm() * MM
     pats = n_patterns(wires)
-    assert [p[:3] for p in pats] == [(0, 1, 2), (3, 4, 5), (6, 7, 8)]
-    assert [p[3] for p in pats] == [0, 5, 6]  # the diagonal of the middle layer starts at x=+10
+    assert pats == [(0, 1, 2), (3, 4, 5), (6, 7, 8)]
     s = np.array(US_SPACING_MM) * MM
     R_iw = np.broadcast_to(np.column_stack([[1, 0, 0], [0, 0, 1], [0, -1, 0]]).T, (5, 3, 3))
     y = np.linspace(0.01, 0.09, 5)
     t_iw = -np.einsum("nij,nj->ni", R_iw, np.column_stack([np.full(5, -0.03), y, np.zeros(5)]))
-    first, diag, last, start = pats[1]
-    end = last if start == first else first
+    first, diag, last = pats[1]  # the middle layer: its diagonal runs from x=+10 to x=-10
 
     def cut(j):  # pixel where wire j crosses each image plane
         a = np.einsum("nij,j->ni", R_iw, wires[j, 0]) + t_iw
@@ -136,8 +135,19 @@ def test_metric_functions_on_exact_data():
         q = a + (a[:, 2] / (a[:, 2] - b[:, 2]))[:, None] * (b - a)
         return q[:, :2] / s
 
-    e, alpha = nwire_middle_errors(cut(start), cut(diag), cut(end), s, wires[diag], R_iw, t_iw)
-    assert np.allclose(e, 0, atol=1e-12) and np.allclose(alpha, y / 0.1)
+    e, alpha = nwire_middle_errors(cut(first), cut(diag), cut(last), s, wires[[first, diag, last]],
+                                   R_iw, t_iw)
+    assert np.allclose(e, 0, atol=1e-12) and np.allclose(alpha, 1 - y / 0.1)
+    # fCal 2.0's N: the diagonal ends inside the parallel wires (x 55 -> 35 between 30 and 60)
+    n2 = np.array([[[30, 0, 20], [30, 40, 20]], [[55, 0, 20], [35, 40, 20]],
+                   [[60, 0, 20], [60, 40, 20]]], float) * MM
+    assert n_patterns(n2) == [(0, 1, 2)]
+    wires = n2  # planes that cut all three wires between their ends
+    t_iw = -np.einsum("nij,nj->ni", R_iw, np.column_stack([np.full(5, -0.03),
+                                                           np.linspace(0.005, 0.035, 5),
+                                                           np.zeros(5)]))
+    e, alpha = nwire_middle_errors(cut(0), cut(1), cut(2), s, n2, R_iw, t_iw)
+    assert np.allclose(e, 0, atol=1e-12)
 
 
 # --- seed 004: point reconstruction --------------------------------------------------------------
@@ -180,6 +190,15 @@ def test_point_reconstruction_noise_floor_and_perturbed(bxp):
     hi = np.sqrt(sig_all2 * chi2.ppf(1 - BAND_TAIL, n - 1) / (n - 1))
     assert lo < m["precision"] < hi
     assert lo < m["accuracy"] < hi * np.sqrt((n - 1) / n + 1.0)
+    # a result written in metres gives the figures in metres
+    res_m = {**res, "length_unit": "m",
+             "transforms": {k: {"matrix": (np.array(v["matrix"]) * [1, 1, 1, MM]).tolist()}
+                            for k, v in res["transforms"].items()},
+             "pixel_spacing": {"us": {"value": [x * MM for x in
+                                                res["pixel_spacing"]["us"]["value"]]}}}
+    m_m = validate(res_m, val)
+    assert m_m["length_unit"] == "m" and m_m["metrics"]["us/cross"]["unit"] == "m"
+    assert m_m["metrics"]["us/cross"]["precision"] == pytest.approx(m["precision"] * MM, rel=1e-6)
     # the PRE list is |p_i - c| and its rms is the accuracy
     assert np.sqrt(np.mean(np.square(m["pre"]))) == pytest.approx(m["accuracy"], rel=1e-6)
     for shift, omega in (((SHIFT_MM, 0, 0), (0, 0, 0)), ((0, 0, 0), (0, 0, TURN_DEG))):
@@ -354,6 +373,16 @@ def test_cad_reconstruction_true_vs_perturbed():
         return reconstruction_errors(p, mesh, sw.R_tracker_mockup, sw.t_tracker_mockup)
 
     true = errors(R_mi, t_mi)
+    # the same through a result document (mm), as the report will call it
+    M = np.eye(4)
+    M[:3, :3], M[:3, 3] = R_mi, t_mi / MM
+    doc = {"format": "factorcal-result/1", "length_unit": "mm",
+           "transforms": {"T_probe_marker_image": {"matrix": M.tolist()}},
+           "pixel_spacing": {"us": {"value": (s / MM).tolist()}}}
+    v = validate_reconstruction(doc, sw, mesh)
+    assert v["unit"] == "mm"
+    assert v["representation"]["rmse"] == pytest.approx(true["representation"]["rmse"] / MM,
+                                                        rel=1e-6)
     assert true["representation"]["rmse"] < CAD_NOISE_FACTOR * noise
     assert true["localization"]["rmse"] < CAD_NOISE_FACTOR * noise
     turned = errors(R_mi @ so3_exp(np.radians([0, 0, TURN_DEG])), t_mi)
@@ -398,3 +427,46 @@ def test_cli_writes_validation_yaml_and_refuses_a_mismatch(bxp, tmp_path):
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1 and "transforms.T_base1_base2" in lines[0]
     assert not (tmp_path / "res" / "validation.yaml").exists()
+
+
+# --- real data: PLUS's own 3-D reprojection error, recomputed ------------------------------------
+
+#: PLUS's regression results on its calibration frames (shared/data/README.md): mean, std, mm.
+PLUS_3D_ERROR_MM = {"1.2": (1.155, 0.520), "2.0": (0.479, 0.227)}
+#: Our segmentation of the same frames is not PLUS's (and PLUS's frame selection is its own):
+#: the recomputed figures may differ by this much (mm).
+PLUS_3D_TOLERANCE_MM = 0.05
+
+
+def _plus_result(v):
+    """PLUS's Image->Probe (scale inside) as a factorcal result: spacing = column norms, the
+    rotation the nearest orthonormal one (PLUS's columns are 0.008 deg off square)."""
+    from plus_data import PLUS_IMAGE_TO_PROBE
+
+    A = np.array(PLUS_IMAGE_TO_PROBE[v])
+    s = np.linalg.norm(A[:, :2], axis=0)
+    x, y = A[:, 0] / s[0], A[:, 1] / s[1]
+    U, _, Vt = np.linalg.svd(np.column_stack([x, y, np.cross(x, y)]))
+    M = np.eye(4)
+    M[:3, :3], M[:3, 3] = U @ Vt, A[:, 3]
+    return {"format": "factorcal-result/1", "length_unit": "mm",
+            "transforms": {"T_probe_image": {"matrix": M.tolist()}},
+            "pixel_spacing": {"us": {"value": s.tolist()}}}
+
+
+@pytest.mark.parametrize("v", ["1.2", "2.0"])
+def test_plus_3d_error_of_plus_calibration_matches_plus(tmp_path, v):
+    from plus_data import CFG, HAVE_DATA, SEQ
+
+    if not HAVE_DATA:
+        pytest.skip("PLUS recordings not found under shared/data")
+    from factorcal.detect_wires import write_observations
+    from factorcal.plus import import_plus
+
+    ds = import_plus(CFG[v], SEQ[v], tmp_path / "ds")
+    write_observations(ds, progress=False)
+    m = validate(_plus_result(v), ds)["metrics"]["us/wires"]
+    mean, std = PLUS_3D_ERROR_MM[v]
+    assert abs(m["reprojection_3d"]["mean"] - mean) < PLUS_3D_TOLERANCE_MM
+    assert abs(m["reprojection_3d"]["std"] - std) < PLUS_3D_TOLERANCE_MM
+    assert len(m["reprojection_3d_per_pattern"]) == 3
