@@ -121,8 +121,8 @@ def simulate_sweep(R_marker_image, t_marker_image, spacing, *, seed: int = 0,
     about a random axis (a robot holding "perpendicular" is not perfect). With
     ``reverse_lanes`` the probe is turned 180 deg about the vertical on the way back (the wrist
     turns at the end of a pass): without it, every frame has the same orientation and most of a
-    calibration error moves the cloud rigidly, which ICP hides from the representation error. The mock-up sits
-    about 1.5 m in front of the tracker unless its pose is given.
+    calibration error moves the cloud rigidly, which ICP hides from the representation error.
+    The mock-up sits about 1.5 m in front of the tracker unless its pose is given.
     """
     import open3d as o3d
     from scipy.spatial.transform import Rotation

@@ -38,7 +38,7 @@ The document ``validate`` returns (and ``factorcal validate`` writes as ``valida
     dataset: <path>
     result: <path or null>
     metrics:                   # one entry per observation (label "sensor/target"), plus
-      us/cross:                #   "target:sensorA|sensorB" entries of kind pose_agreement
+      us/cross:                #   "target:sensorA+sensorB" entries of kind pose_agreement
         kind: point_reconstruction
         ...                    # see the metric functions for the keys; each entry repeats
         unit: mm               #   its units: unit (lengths), angle_unit, and *_px in pixels
@@ -479,7 +479,7 @@ def _uses_per_sample(graph, chain) -> bool:
 # --- per observation kind ------------------------------------------------------------------------
 
 
-def _us_point(ds, graph, obs, est, out, skipped):
+def _us_point(ds, graph, obs, est, skipped):
     sensor, target = ds.sensors[obs.sensor], ds.targets[obs.target]
     s = est.spacing[obs.sensor]
     p = np.empty((len(obs), 3))
@@ -496,7 +496,7 @@ def _us_point(ds, graph, obs, est, out, skipped):
     return m
 
 
-def _us_wire(ds, graph, obs, est, out, skipped):
+def _us_wire(ds, graph, obs, est, skipped):
     sensor, target = ds.sensors[obs.sensor], ds.targets[obs.target]
     s = est.spacing[obs.sensor]
     n = len(obs)
@@ -539,7 +539,7 @@ def _us_wire(ds, graph, obs, est, out, skipped):
     return m
 
 
-def _corner(ds, graph, obs, est, out, skipped):
+def _corner(ds, graph, obs, est, skipped):
     import cv2
 
     from factorcal.factors import camera_corner
@@ -591,7 +591,7 @@ def _corner(ds, graph, obs, est, out, skipped):
     return m
 
 
-def _point_pair(ds, graph, obs, est, out, skipped):
+def _point_pair(ds, graph, obs, est, skipped):
     sensor, target = ds.sensors[obs.sensor], ds.targets[obs.target]
     c = target.position if target.position is not None else est.points.get(obs.target)
     if c is None:
@@ -638,7 +638,7 @@ def _agreements(ds, entries: dict) -> dict:
             for j in range(k + 1, len(items)):
                 (oa, ma), (ob, mb) = items[k], items[j]
                 dR = ma["mean_R"].T @ mb["mean_R"]
-                out[f"{target}:{oa.sensor}|{ob.sensor}"] = {
+                out[f"{target}:{oa.sensor}+{ob.sensor}"] = {
                     "kind": "pose_agreement", "frame": frame,
                     "translation": float(np.linalg.norm(mb["mean_t"] - ma["mean_t"])),
                     "translation_xyz": mb["mean_t"] - ma["mean_t"],
@@ -648,7 +648,8 @@ def _agreements(ds, entries: dict) -> dict:
 
 # --- conversion to the result's units ------------------------------------------------------------
 
-_LENGTH_KEYS = {"mean", "std", "rms", "rmse", "max", "precision", "accuracy", "bias", "pre", "known_point",
+_LENGTH_KEYS = {"mean", "std", "rms", "rmse", "max", "precision", "accuracy", "bias", "pre",
+                "known_point",
                 "calibrated_point", "mean_t", "translation_mean_abs", "translation_std",
                 "linear", "linear_mean", "linear_std", "centre", "tangential_mean",
                 "translation", "translation_xyz"}
@@ -704,7 +705,7 @@ def validate(result, dataset, *, quiet: bool = True) -> dict:
         label = f"{obs.sensor}/{obs.target}"
         if label in entries:
             label = f"{label}#{obs.index}"
-        m = _HANDLERS[obs.kind](ds, graph, obs, est, entries, skipped)
+        m = _HANDLERS[obs.kind](ds, graph, obs, est, skipped)
         if m is not None:
             entries[label] = (obs, {"kind": kinds[obs.kind], "file": obs.file, **m})
     metrics = {label: m for label, (_, m) in entries.items()}
@@ -741,8 +742,8 @@ def table_rows(doc: dict) -> list[tuple[str, str, str, str]]:
         k = m["kind"]
         if k == "point_reconstruction":
             if "accuracy" in m:
-                rows.append((label, "accuracy ||rms(BXp - c)||", _fmt(m["accuracy"]), u))
-            rows.append((label, "precision ||rms(BXp - mean)||", _fmt(m["precision"]), u))
+                rows.append((label, "accuracy ‖rms(BXp − c)‖", _fmt(m["accuracy"]), u))
+            rows.append((label, "precision ‖rms(BXp − mean)‖", _fmt(m["precision"]), u))
             ps = m["pre_stats"]
             rows.append((label, f"PRE mean ± std (n={ps['count']})",
                          f"{_fmt(ps['mean'])} ± {_fmt(ps['std'])}", u))
@@ -756,10 +757,10 @@ def table_rows(doc: dict) -> list[tuple[str, str, str, str]]:
             if m.get("inplane_rms_px") is not None:
                 rows.append((label, "2-D in-plane error rms", _fmt(m["inplane_rms_px"]), "px"))
         elif k == "pose_spread":
-            rows.append((label, f"board in {m['frame']}: |dev| x, y, z (n={m['count']})",
+            rows.append((label, f"board in {m['frame']}: mean abs dev x, y, z (n={m['count']})",
                          _fmt(m["translation_mean_abs"]), u))
             rows.append((label, "std x, y, z", _fmt(m["translation_std"]), u))
-            rows.append((label, "|dev| roll, pitch, yaw", _fmt(m["rpy_mean_abs"]), a))
+            rows.append((label, "mean abs dev roll, pitch, yaw", _fmt(m["rpy_mean_abs"]), a))
             rows.append((label, "std roll, pitch, yaw", _fmt(m["rpy_std"]), a))
             rows.append((label, "held-out reprojection rms", _fmt(m["reprojection_rms_px"]), "px"))
         elif k == "pointer_touch":
@@ -774,6 +775,7 @@ def table_rows(doc: dict) -> list[tuple[str, str, str, str]]:
 
 
 def markdown_table(doc: dict) -> str:
+    """The headline figures as a Markdown table (what ``factorcal validate`` prints)."""
     lines = ["| observation | metric | value | unit |", "|---|---|---|---|"]
     lines += [f"| {a} | {b} | {c} | {d} |" for a, b, c, d in table_rows(doc)]
     for s in doc.get("skipped", []):

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -302,7 +301,7 @@ def test_handeye_spread_noise_floor_and_perturbed(tmp_path_factory):
     assert abs(r1**2 - m["rotation_rms"] ** 2 - w_var) < cross + 0.05 * w_var
 
 
-# --- seed 003: dual robot --------------------------------------------------------------------------
+# --- seed 003: dual robot ----------------------------------------------------------------------
 
 
 def test_pointer_touch_noise_floor_and_perturbed(tmp_path_factory):
@@ -346,10 +345,10 @@ def test_pointer_touch_noise_floor_and_perturbed(tmp_path_factory):
 def test_dual_robot_boards_agree_and_a_wrong_base_shows(tmp_path_factory):
     d, cal, val = _split(tmp_path_factory, "dual_robot", n=20)
     res = truth_result(d / "all" / "truth.yaml")
-    a = validate(res, val)["metrics"]["board:cam1|cam2"]
+    a = validate(res, val)["metrics"]["board:cam1+cam2"]
     assert a["frame"] == "base1" and a["translation"] < 1.0 and a["rotation"] < 0.3
     bad = _move(res, "T_base1_base2", shift_mm=(0, 0, SHIFT_MM))
-    b = validate(bad, val)["metrics"]["board:cam1|cam2"]
+    b = validate(bad, val)["metrics"]["board:cam1+cam2"]
     # base2 moved 2 mm along its z: the board seen by robot 2 moves 2 mm in base1
     assert abs(b["translation"] - SHIFT_MM) < a["translation"] + 1e-6
 
