@@ -92,6 +92,9 @@ def _parser() -> argparse.ArgumentParser:
     bench.add_parser(sub)
     plan.add_parser(sub)
 
+    from .validate import add_parser as add_validate
+    add_validate(sub)
+
     d = sub.add_parser("demo", help="calibrate the bundled default dataset")
     d.add_argument("--out", type=Path, default=Path("factorcal-demo"),
                    help="output directory (default ./factorcal-demo)")
@@ -148,6 +151,10 @@ def main(argv=None) -> int:
             from . import bench
 
             return bench.run(args)
+        if args.command == "validate":
+            from .validate import run as run_validate
+
+            return run_validate(args)
         if args.command == "demo":
             from factorcal.datasets import default_dataset
 

@@ -133,7 +133,9 @@ def _camera_views(problem: Problem, init: dict) -> list:
             ts = grp.t
             for tu in np.unique(ts):
                 sel = ts == tu
-                if sel.sum() < 6:
+                # calibrateCamera wants 6 points a view; PnP with known intrinsics starts a
+                # coplanar view from 4 (one ArUco / AprilTag marker)
+                if sel.sum() < (6 if sensor.intrinsics is None else 4):
                     continue
                 per_view.append((grp, tu, grp.data["p_board"][sel], grp.data["uv"][sel]))
         if len(per_view) < MIN_VIEWS and sensor.intrinsics is None:

@@ -279,10 +279,6 @@ def test_charuco_calibration_recovers_the_intrinsics(charuco_views, tmp_path):
     assert rms < SYNTH_SIGMA_PX  # the written sigma is not below the data's own noise
 
 
-@pytest.mark.xfail(raises=InputError, strict=True,
-                   reason="factorcal.initialize starts a view's pose only from >= 6 corners "
-                   "(a marker has 4); with 4 allowed when the intrinsics are known, this passes "
-                   "(z < 0.2)")
 def test_single_marker_pose(tmp_path):
     """(c) one AprilTag seen by a calibrated camera: T_camera_marker within N_SIGMA of the
     truth (rotation and translation, in the tangent space of the estimate)."""
