@@ -317,43 +317,89 @@ def chessboard_table(res: dict | None) -> list[str]:
 
 
 def plus_recordings(workdir: Path) -> dict | None:
-    """factorcal on PLUS's fCal recordings from its own segmentation: calibrate on the even
-    frames, validate on the odd (held-out) ones, beside PLUS's published figures."""
+    """factorcal on PLUS's fCal recordings from its own segmentation: calibrate on half the
+    frames, validate on the other (held-out) half with PLUS's own 3-D middle-wire metric and
+    the per-wire 2-D error; PLUS's matrix is scored by the same code on the same frames."""
     from .detect_wires import write_observations
     from .plus import import_plus
+    from .result import write_result
+    from .validate import holdout_split, validate
 
     base = DATA / "plus_fcal_nwire"
     pairs = {"1.2": ("fCal_Test_Calibration_3NWires.igs.mha",
                      "PlusDeviceSet_fCal_Sim_SpatialCalibration_1.2.xml", (1.155, 0.520)),
              "2.0": ("fCal_Test_Calibration_3NWires_fCal2.0.igs.mha",
                      "PlusDeviceSet_fCal_Sim_SpatialCalibration_2.0.xml", (0.479, 0.227))}
-    if not all((base / s).is_file() for s, _, _ in pairs.values()):
+    if not all((base / s).is_file() and (base / c).is_file() for s, c, _ in pairs.values()):
         return None
-    try:
-        from .validate import validate
-    except ImportError:
-        validate = None
     out = {}
     for version, (seq, cfg, published) in pairs.items():
         d = Path(workdir) / f"plus_{version}"
         import_plus(base / cfg, base / seq, d)
         summary = write_observations(d, progress=False)
-        train, held = _split_frames(d, Path(workdir) / f"plus_{version}_train",
-                                    Path(workdir) / f"plus_{version}_held")
+        train, held = holdout_split(d, Path(workdir) / f"plus_{version}_train",
+                                    Path(workdir) / f"plus_{version}_held", every=2)
         sol = calibrate(train)
-        row = {"frames": summary["usable"], "segmented": summary["found"],
-               "segmentation_ms_per_frame": summary["ms_per_frame"],
-               "plus_published_calibration_frames_mm": list(published),
-               "residual_rms": {k: v.get("rms_mm", v.get("rms")) for k, v in
-                                sol.residuals.items()},
-               "std_T_probe_image": _std_of(sol)}
-        if validate is not None:
-            res_dir = Path(workdir) / f"plus_{version}_result"
-            from .result import write_result
-            write_result(sol, res_dir)
-            row["held_out"] = _jsonable(validate(res_dir, held))
-        out[version] = row
+        res_dir = Path(workdir) / f"plus_{version}_result"
+        write_result(sol, res_dir)
+        mine = validate(res_dir, held)
+        plus = validate(_plus_result(res_dir, version), held)
+        out[version] = {
+            "frames": summary["usable"], "segmented": summary["found"],
+            "segmentation_ms_per_frame": summary["ms_per_frame"],
+            "plus_published_calibration_frames_mm": list(published),
+            "std": _std_of(sol),
+            "held_out_factorcal": _nwire(mine), "held_out_plus_matrix": _nwire(plus)}
     return out
+
+
+def _nwire(doc: dict) -> dict:
+    m = next(m for m in doc["metrics"].values() if m["kind"] == "nwire")
+    r = m.get("reprojection_3d", {})
+    return {"3d_mean": r.get("mean"), "3d_std": r.get("std"),
+            "inplane_mean": m["inplane"]["mean"], "inplane_std": m["inplane"]["std"]}
+
+
+def _plus_result(res_dir: Path, version: str) -> dict:
+    """Our result document with Image -> Probe replaced by PLUS's published matrix (scale
+    inside: column norms = spacing, nearest rotation by SVD)."""
+    from .validate import load_result
+
+    doc = load_result(res_dir)
+    M = np.eye(4)
+    M[:3, :] = np.asarray(PLUS_IMAGE_TO_PROBE[version])
+    (name,) = [k for k in doc["transforms"] if k.endswith("_image")]
+    R, t, spacing = _decompose(M)
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, t
+    doc["transforms"][name] = {**doc["transforms"][name], "matrix": T.tolist(),
+                               "translation": t.tolist()}
+    (sensor,) = doc["pixel_spacing"]
+    doc["pixel_spacing"][sensor] = {**doc["pixel_spacing"][sensor], "value": list(spacing)}
+    return doc
+
+
+def _decompose(M):
+    A = M[:3, :3]
+    spacing = np.linalg.norm(A, axis=0)[:2]
+    B = A.copy()
+    B[:, 0] /= spacing[0]
+    B[:, 1] /= spacing[1]
+    B[:, 2] = np.cross(B[:, 0], B[:, 1])
+    U, _, Vt = np.linalg.svd(B)
+    R = U @ np.diag([1, 1, np.linalg.det(U @ Vt)]) @ Vt
+    return R, M[:3, 3], spacing
+
+
+#: PLUS's own Image -> Probe on these recordings (shared/data/README.md; scale inside, mm/px)
+PLUS_IMAGE_TO_PROBE = {
+    "1.2": [[0.00183186, 0.0729281, -0.0100928, 11.1551],
+            [-0.0777188, 0.00280788, 0.00822424, 45.9713],
+            [0.008793, 0.00953226, 0.0747944, -7.35909]],
+    "2.0": [[-0.000519165, 0.0744587, 0.000837223, 11.2137],
+            [-0.0803067, -6.68987e-05, 0.00174527, 48.4162],
+            [0.00181709, -0.000804192, 0.0773718, -0.398993]],
+}
 
 
 def _std_of(sol) -> dict:
@@ -380,55 +426,27 @@ def _jsonable(x):
     return x
 
 
-def _split_frames(ds_dir: Path, train_dir: Path, held_dir: Path):
-    """Copy a dataset twice: observations of even frames (train), of odd frames (held out)."""
-    import shutil
-    doc = yaml.safe_load((ds_dir / "dataset.yaml").read_text())
-    for out, parity in ((train_dir, 0), (held_dir, 1)):
-        if out.exists():
-            shutil.rmtree(out)
-        shutil.copytree(ds_dir, out)
-        for o in doc["observations"]:
-            lines = (ds_dir / o["file"]).read_text().splitlines()
-            times = sorted({ln.split(",")[0] for ln in lines[1:]}, key=float)
-            keep = {t for k, t in enumerate(times) if k % 2 == parity}
-            (out / o["file"]).write_text("\n".join(
-                [lines[0]] + [ln for ln in lines[1:] if ln.split(",")[0] in keep]) + "\n")
-    return train_dir, held_dir
-
-
 def plus_table(res: dict | None) -> list[str]:
     if res is None:
         return ["## PLUS recordings: not found under shared/data"]
-    lines = ["## PLUS fCal recordings: factorcal's own segmentation, even frames calibrate, "
-             "odd frames held out", "",
-             "| phantom | segmented | segmentation ms/frame | residual RMS (calibration) | "
-             "sigma T_probe_image (trans mm, rot deg) | held-out 3-D middle-wire error | "
-             "PLUS published (calibration frames) |", "|---|---|---|---|---|---|---|"]
+    lines = ["## PLUS fCal recordings: factorcal's own segmentation; half the frames "
+             "calibrate, the other half held out; PLUS's matrix scored by the same code", "",
+             "| phantom | segmented | ms/frame | held-out 3-D middle-wire (factorcal) | "
+             "same, PLUS's matrix | held-out 2-D in-plane (factorcal) | same, PLUS's matrix | "
+             "PLUS published (calibration frames) | factorcal sigma T_image (mm, deg) |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for v, r in res.items():
-        std = next(iter(r["std_T_probe_image"].values()), {})
+        a, b = r["held_out_factorcal"], r["held_out_plus_matrix"]
+        std = next((x for k, x in r["std"].items() if k.endswith("_image")), None)
         sd = (f"{np.linalg.norm(std['translation_mm']):.3f} / "
               f"{np.linalg.norm(std['rotation_deg']):.3f}") if std else ""
-        held = r.get("held_out", {})
-        held_txt = _held_text(held)
-        resid = ", ".join(f"{k} {1e3 * x:.3f} mm" if x is not None and x < 1 else f"{k} {x}"
-                          for k, x in r["residual_rms"].items())
         p = r["plus_published_calibration_frames_mm"]
-        lines.append(f"| fCal {v} | {r['segmented']}/{r['frames']} | "
-                     f"{r['segmentation_ms_per_frame']:.1f} | {resid} | {sd} | {held_txt} | "
-                     f"{p[0]:.3f} ± {p[1]:.3f} mm |")
+        lines.append(
+            f"| fCal {v} | {r['segmented']}/{r['frames']} | {r['segmentation_ms_per_frame']:.1f} "
+            f"| {a['3d_mean']:.3f} ± {a['3d_std']:.3f} mm | {b['3d_mean']:.3f} ± {b['3d_std']:.3f}"
+            f" mm | {a['inplane_mean']:.3f} ± {a['inplane_std']:.3f} mm | {b['inplane_mean']:.3f}"
+            f" ± {b['inplane_std']:.3f} mm | {p[0]:.3f} ± {p[1]:.3f} mm | {sd} |")
     return lines
-
-
-def _held_text(held: dict) -> str:
-    metrics = held.get("metrics", held)
-    for key, m in metrics.items() if isinstance(metrics, dict) else ():
-        if "3d" in key.lower() or "reprojection" in key.lower():
-            if isinstance(m, dict) and "mean" in m:
-                return f"{m['mean']:.3f} ± {m.get('std', float('nan')):.3f} {m.get('unit', 'mm')}"
-            if isinstance(m, dict) and "value" in m:
-                return f"{m['value']:.3f} {m.get('unit', '')}"
-    return "(validate not available)" if not held else "see bench.json"
 
 
 # --- speed ---------------------------------------------------------------------------------------
