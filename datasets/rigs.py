@@ -327,13 +327,82 @@ def _zphantom_parts(w: RigWriter, sweep, R_mi, p_mi, t_offset=0.0):
                   _us_rows(t_obs + t_offset, uv, w.rng, wire))
 
 
-def rig_zphantom_tracked(rng, seed, n=160):
+#: The moving Z-phantom scan (``lag``): tracker rate, and the in-plane motion on top of the
+#: sweep (amplitude, frequency) that makes the image stream's temporal offset observable.
+STREAM_HZ = 30.0
+LAG_MOTION = {"lateral": (15.0e-3, 0.35), "depth": (6.0e-3, 0.27), "roll_deg": (5.0, 0.21)}
+
+
+def _zphantom_moving_sweep(rng, n, R_mi, p_mi, lag, stream_hz=STREAM_HZ):
+    """The Z-phantom scan with a temporal offset: the probe sweeps 50 mm along A -> B and back
+    (smoothly, 40 s) while it also moves in the image plane (lateral, depth and a roll about the
+    plane's normal, LAG_MOTION), so that a late or early image no longer fits the tracker. The
+    tracker samples at ``stream_hz`` on its own clock; frame i's true time is tau_i (frames at
+    n / 40 s, between tracker samples) and it is stamped ``tau_i - lag``: observation time t
+    sees the stream at t + lag, the dataset's ``time_offset`` convention."""
+    R_tp, p_tp = _tracker_scene(rng)
+    R_pw = _rot(rng, 3.0)
+    p_pw = np.array([0.02, -0.03, -0.12]) + rng.normal(size=3) * 0.002
+    R_tw, p_tw = compose(R_tp, p_tp, R_pw, p_pw)
+    duration = 40.0
+    R_wi = np.column_stack([[1, 0, 0], [0, 0, 1], [0, -1, 0]]).astype(float)
+
+    def T_wires_image(tau):
+        (a_x, f_x), (a_z, f_z), (a_r, f_r) = (LAG_MOTION[k] for k in ("lateral", "depth",
+                                                                      "roll_deg"))
+        y = 0.010 + 0.025 * (1.0 - np.cos(2 * np.pi * tau / duration))
+        x = -0.0304 + a_x * np.sin(2 * np.pi * f_x * tau)
+        z = a_z * np.sin(2 * np.pi * f_z * tau + 1.0)
+        roll = np.radians(a_r) * np.sin(2 * np.pi * f_r * tau + 0.5)
+        R = R_wi @ Rotation.from_rotvec(np.outer(roll, [0.0, 0.0, 1.0])).as_matrix()
+        return R, np.column_stack([x, y, z])
+
+    t_stream = np.arange(-1.0, duration + 1.0, 1.0 / stream_hz)
+    R_ti, t_ti = compose(R_tw, p_tw, *T_wires_image(t_stream))
+    R_tm, t_tm = compose(R_ti, t_ti, *inverse(R_mi, p_mi))
+    # frames at ~n / 40 s on their own clock: a period incommensurate with the tracker's, so
+    # that the frames fall at every phase between two tracker samples (as real ones do)
+    tau = 0.13 + np.arange(n) * (duration - 0.3) / n * (1.0 + 1.0 / (7.0 * np.pi * n))
+    obs = _wire_cuts(*inverse(*T_wires_image(tau)), tau - lag)
+    return {"R_tp": R_tp, "p_tp": p_tp, "R_pw": R_pw, "p_pw": p_pw, "R_tm": R_tm, "t_tm": t_tm,
+            "t": t_stream, "obs": obs}
+
+
+def _wire_cuts(Ri, ti, t):
+    """(t, uv, wire) rows, time then wire: where each wire cuts each image plane (T_image_wires
+    per frame: Ri, ti), in pixels."""
+    n = len(t)
+    rows_t, rows_uv, rows_w = [], [], []
+    for j, (a, b) in enumerate(zphantom_wires_mm() * MM):
+        a_i = np.einsum("nij,j->ni", Ri, a) + ti
+        b_i = np.einsum("nij,j->ni", Ri, b) + ti
+        lam = a_i[:, 2] / (a_i[:, 2] - b_i[:, 2])
+        q = a_i + lam[:, None] * (b_i - a_i)
+        rows_t.append(t)
+        rows_uv.append(q[:, :2] / np.array(US_SPACING_MM) / MM)
+        rows_w.append(np.full(n, j))
+    order = np.lexsort((np.concatenate(rows_w), np.concatenate(rows_t)))
+    return (np.concatenate(rows_t)[order], np.concatenate(rows_uv)[order],
+            np.concatenate(rows_w)[order])
+
+
+def rig_zphantom_tracked(rng, seed, n=160, lag=None):
+    """``lag`` (s): the moving scan of ``_zphantom_moving_sweep``, the image timestamps early by
+    ``lag`` against the 30 Hz tracker, the sensor declared ``time_offset: unknown`` and the
+    true offset in truth.yaml under ``time_offsets``. None: seed 002's scan, tracker and images
+    on the same clock (the default, unchanged)."""
     w = RigWriter("zphantom_tracked", seed, rng)
     R_mi, p_mi = _probe_image_offset(rng, 120.0)
-    sweep = _zphantom_sweep(rng, n, R_mi, p_mi)
+    if lag is None:
+        sweep = _zphantom_sweep(rng, n, R_mi, p_mi)
+    else:
+        sweep = _zphantom_moving_sweep(rng, n, R_mi, p_mi, float(lag))
     w.stream("tracker", "probe_marker", "tracker_probe.csv", sweep["t"], sweep["R_tm"],
              sweep["t_tm"], TRACKER_SIGMA)
     _zphantom_parts(w, sweep, R_mi, p_mi)
+    if lag is not None:
+        w.sensors["us"]["time_offset"] = "unknown"
+        w.truth["time_offsets"] = {"us": float(lag)}
     return w
 
 

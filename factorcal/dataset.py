@@ -128,6 +128,10 @@ class Sensor:
     intrinsics: np.ndarray | None = None  # (9,) fx,fy,cx,cy,k1,k2,p1,p2,k3 (camera); None = unknown
     image_size: tuple[int, int] | None = None  # (w, h) pixels
     tip: np.ndarray | None = None  # (3,) metres in `frame` (pointer only)
+    #: seconds: an observation at time t of this sensor sees the pose streams at t + time_offset
+    #: (interpolated on SE(3)); None = not declared (observations match stream samples exactly)
+    time_offset: float | None = None
+    time_offset_unknown: bool = False  # estimate it (starting from time_offset = 0)
 
 
 @dataclass
@@ -650,9 +654,9 @@ def _image_size(ctx: _Ctx, v, path: str) -> tuple[int, int]:
 def _sensors(ctx: _Ctx, v) -> dict[str, Sensor]:
     v = ctx.mapping(v, "sensors", what="a mapping of sensor names to {kind, frame, ...}")
     allowed = {
-        "ultrasound": ("kind", "frame", "pixel_spacing", "image_size"),
-        "camera": ("kind", "frame", "model", "intrinsics", "image_size"),
-        "pointer": ("kind", "frame", "tip"),
+        "ultrasound": ("kind", "frame", "pixel_spacing", "image_size", "time_offset"),
+        "camera": ("kind", "frame", "model", "intrinsics", "image_size", "time_offset"),
+        "pointer": ("kind", "frame", "tip", "time_offset"),
     }
     out: dict[str, Sensor] = {}
     for name, s in v.items():
@@ -669,6 +673,14 @@ def _sensors(ctx: _Ctx, v) -> dict[str, Sensor]:
         sensor = Sensor(name=name, kind=kind, frame=frame)
         if "image_size" in s:
             sensor.image_size = _image_size(ctx, s["image_size"], f"{path}.image_size")
+        if "time_offset" in s:
+            if s["time_offset"] == "unknown":
+                sensor.time_offset, sensor.time_offset_unknown = 0.0, True
+            else:
+                sensor.time_offset = ctx.number(
+                    s["time_offset"], f"{path}.time_offset",
+                    what="unknown or a number of seconds (stream time = observation time + "
+                         "time_offset)")
         if kind == "ultrasound":
             ps = ctx.require(s, "pixel_spacing", path, "unknown or [su, sv]")
             if ps != "unknown":

@@ -20,7 +20,25 @@ Stream noise
 Variables
     Pose3 per unknown edge (``T_parent_child`` as declared), Vector2 pixel spacing per ultrasound
     sensor with unknown spacing, Vector9 ``[fx, fy, cx, cy, k1, k2, p1, p2, k3]`` per camera with
-    unknown intrinsics, Vector3 per point target with unknown position. SI units inside.
+    unknown intrinsics, Vector3 per point target with unknown position, Vector1 ``dt`` (s) per
+    sensor with an unknown temporal offset. SI units inside.
+
+Temporal offset
+    A sensor that declares ``time_offset`` sees every pose stream of its chains at ``s = t + dt``
+    (t its observation time), interpolated on SE(3) between the two samples around s:
+    ``T(s) = T_k Exp(alpha xi_k)``, ``xi_k = Log(T_k^-1 T_{k+1})``, ``alpha = (s - t_k) / (t_{k+1}
+    - t_k)``. The edge's right velocity is ``xi_k / (t_{k+1} - t_k)`` per second of dt; the chain
+    maps carry it into the chain's right tangent, so ``d r / d dt = J_chain sum_j M_j v_j``.
+    Stream noise of such a row, to first order: ``(1 - alpha) delta_k + alpha delta_{k+1}``; the
+    rows of one observation time share k and alpha, so their block covariance is
+    ``((1 - alpha)^2 + alpha^2) J Sigma J^T``, i.e. J_delta scaled by ``sqrt((1-alpha)^2 +
+    alpha^2)``. Two observation times that share a stream sample are still whitened as
+    independent blocks (the correlation through that one sample is neglected: exact when the
+    stream samples faster than the sensor, as trackers at 30-60 Hz against images do; the block
+    of an interpolated time is kept apart from the exact rows at the same tick). Rows whose
+    ``t + dt`` (at the starting dt) falls outside a stream, or in a gap of it, are dropped with a
+    warning; during the solve a time beyond a stream's end holds the end sample (alpha clipped),
+    never extrapolated. Without ``time_offset`` nothing of this runs: rows match samples exactly.
 """
 
 from __future__ import annotations
@@ -34,7 +52,7 @@ from factorcal.factors import camera_corner, point_pair, pose_loop, us_point, us
 
 from .errors import Finding, InputError
 from .frames import Chain, FrameGraph
-from .lie import adjoint, compose, inverse
+from .lie import adjoint, compose, inverse, se3_exp, se3_log
 
 POSE_DOF = 6
 #: Residual dimension per row of each kind.
@@ -48,7 +66,7 @@ CHOLESKY_JITTER = 1e-12
 @dataclass
 class Variable:
     name: str  # e.g. "T_flange_image", "pixel_spacing/us", "intrinsics/cam", "points/cross"
-    kind: str  # "pose" | "pose_sample" | "spacing" | "intrinsics" | "point"
+    kind: str  # "pose" | "pose_sample" | "spacing" | "intrinsics" | "point" | "time_offset"
     dim: int
     key: int
     ref: object = None  # edge index, sensor name or target name
@@ -70,15 +88,25 @@ class Group:
     label: str = ""
     offset: int = 0  # first residual index in the stacked vector
     data: dict = field(default_factory=dict)  # per-kind constant inputs (uv, points, ...)
+    #: sensor whose temporal offset applies: its streams are interpolated at ut + dt
+    interp: str | None = None
 
     @property
     def n(self) -> int:
         return len(self.t)
 
     @classmethod
-    def build(cls, kind, chain, t, graph: FrameGraph, **kw) -> "Group":
+    def build(cls, kind, chain, t, graph: FrameGraph, *, shift: float | None = None,
+              **kw) -> "Group":
+        """``shift``: the starting temporal offset of an interpolated group (``interp`` set);
+        its ``samples`` are then the interval of each time at that offset (for reference only:
+        evaluation re-brackets at the current dt)."""
         ut, uidx = np.unique(t, return_inverse=True)
-        samples = {i: graph.sample_index(i, ut) for i, _ in chain if graph.edge(i).kind == "stream"}
+        streams = [i for i, _ in chain if graph.edge(i).kind == "stream"]
+        if shift is None:
+            samples = {i: graph.sample_index(i, ut) for i in streams}
+        else:
+            samples = {i: graph.bracket(i, ut + shift)[0] for i in streams}
         return cls(kind, chain, t, ut, np.asarray(uidx).reshape(-1), samples, **kw)
 
     @property
@@ -94,6 +122,8 @@ class Problem:
         self.graph = FrameGraph(dataset.edges)
         self.variables: dict[str, Variable] = {}
         self._make_variables()
+        self.warnings: list[str] = []  # e.g. rows dropped outside the streams' time range
+        self._stream_xi: dict[int, tuple] = {}  # stream -> (xi_k (N-1, 6), t_{k+1} - t_k)
         self.groups: list[Group] = []
         self._make_observation_groups()
         self._make_loop_groups()
@@ -136,6 +166,9 @@ class Problem:
         for name, g in self.ds.targets.items():
             if g.kind == "point" and g.position is None:
                 self._add(f"points/{name}", "point", 3, name)
+        for name, s in self.ds.sensors.items():
+            if s.time_offset_unknown:
+                self._add(f"time_offsets/{name}", "time_offset", 1, name)
         self.pose_var_of_edge = {
             v.ref: v for v in self.variables.values() if v.kind == "pose"
         }
@@ -174,18 +207,34 @@ class Problem:
             # on the order of the CSV rows.
             sub = obs.wire if obs.wire is not None else obs.corner
             order = np.lexsort((np.zeros(len(obs.t)) if sub is None else sub, obs.t))
-            active = g.active_streams(obs.t[order])
+            shifted = sensor.time_offset is not None
+            if shifted:  # streams at t + dt, interpolated (module docstring)
+                active = g.covering_streams(obs.t[order] + sensor.time_offset)
+            else:
+                active = g.active_streams(obs.t[order])
             patterns, inverse_idx = np.unique(active, axis=0, return_inverse=True)
             inverse_idx = np.asarray(inverse_idx).reshape(-1)
+            dropped = 0
             for k, pattern in enumerate(patterns):
                 rows = order[np.flatnonzero(inverse_idx == k)]
                 streams = tuple(s for s, on in zip(g.streams, pattern) if on)
                 chain = g.chain(streams, sensor.frame, target.frame)
+                if chain is None and shifted and g.static_chain(sensor.frame, target.frame):
+                    dropped += len(rows)
+                    continue
                 if chain is None:
                     self._no_chain(obs, sensor, target, rows[0], streams)
                 self.groups.append(Group.build(
                     obs.kind, chain, obs.t[rows], g, obs=obs, rows=rows,
-                    label=f"{obs.sensor}/{obs.target}"))
+                    label=f"{obs.sensor}/{obs.target}",
+                    shift=sensor.time_offset if shifted else None,
+                    interp=obs.sensor if shifted else None))
+            if dropped:
+                self.warnings.append(
+                    f"{obs.sensor}/{obs.target} ({obs.file}): {dropped} of {len(obs.t)} rows "
+                    f"dropped: their time + time_offset ({sensor.time_offset:+.4f} s at the "
+                    "start) lies outside a pose stream of their chain or in a gap of it (not "
+                    "extrapolated)")
 
     def _no_chain(self, obs, sensor, target, row, streams):
         g = self.graph
@@ -241,7 +290,8 @@ class Problem:
     # --- layout and noise ------------------------------------------------------------------------
     def _layout(self):
         offset = 0
-        sigma_meas, block_time = [], []
+        sigma_meas, block_time, block_tag = [], [], []
+        sensors = list(self.ds.sensors)
         for grp in self.groups:
             grp.offset = offset
             offset += grp.size
@@ -258,12 +308,20 @@ class Problem:
                 s = np.full(3, grp.obs.sigma)
             sigma_meas.append(np.tile(s, grp.n))
             block_time.append(np.repeat(grp.t, m))
+            # interpolated rows see other samples than the exact rows of the same tick
+            block_tag.append(np.full(grp.size, 0 if grp.interp is None
+                                     else 1 + sensors.index(grp.interp)))
             self._group_data(grp)
         self.n_residuals = offset
         self.sigma_meas = np.concatenate(sigma_meas)
         # Noise blocks: every residual at one time shares that time's stream samples.
         ticks = np.round(np.concatenate(block_time) / 1e-6).astype(np.int64)
-        _, block_id = np.unique(ticks, return_inverse=True)
+        tags = np.concatenate(block_tag)
+        if tags.any():
+            _, block_id = np.unique(np.stack([ticks, tags], axis=1), axis=0, return_inverse=True)
+            block_id = np.asarray(block_id).reshape(-1)
+        else:  # no temporal offset anywhere: blocks by tick alone, as always
+            _, block_id = np.unique(ticks, return_inverse=True)
         order = np.argsort(block_id, kind="stable")
         sizes = np.bincount(block_id)
         starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
@@ -306,7 +364,9 @@ class Problem:
         i, fwd = step
         e = self.graph.edge(i)
         n = len(grp.ut)
-        if e.kind == "stream":
+        if e.kind == "stream" and grp.interp is not None:
+            R, t, _, _ = self.stream_interp(grp, i, values)
+        elif e.kind == "stream":
             idx = grp.samples[i]
             R, t = e.stream.R[idx], e.stream.p[idx]
         elif e.kind == "per_sample":
@@ -322,6 +382,34 @@ class Problem:
         if per_row:
             R, t = R[grp.uidx], t[grp.uidx]
         return R, t
+
+    def time_offset(self, sensor: str, values: dict) -> float:
+        """dt of a sensor (s): its variable's value when unknown, else the value declared."""
+        name = f"time_offsets/{sensor}"
+        if name in self.variables:
+            return float(np.asarray(values[name]).reshape(-1)[0])
+        return float(self.ds.sensors[sensor].time_offset)
+
+    def stream_interp(self, grp: Group, i: int, values: dict):
+        """Stream edge i of an interpolated group at ``s = ut + dt`` (module docstring): R (nu,
+        3, 3), t (nu, 3), the edge's right velocity per second of dt (nu, 6; zero where s is
+        beyond the stream's end) and the noise scale ``sqrt((1 - alpha)^2 + alpha^2)`` (nu,)."""
+        st = self.graph.edge(i).stream
+        if i not in self._stream_xi:  # constant data: Log of every interval, once
+            Ri, ti = inverse(st.R[:-1], st.p[:-1])
+            self._stream_xi[i] = (se3_log(*compose(Ri, ti, st.R[1:], st.p[1:])), np.diff(st.t))
+        xi, span = self._stream_xi[i]
+        s = grp.ut + self.time_offset(grp.interp, values)
+        k, alpha, _ = self.graph.bracket(i, s)
+        if len(st.t) < 2:  # a single sample: held
+            n = len(s)
+            return (np.broadcast_to(st.R[0], (n, 3, 3)), np.broadcast_to(st.p[0], (n, 3)),
+                    np.zeros((n, POSE_DOF)), np.ones(n))
+        dR, dp = se3_exp(alpha[:, None] * xi[k])
+        R, t = compose(st.R[k], st.p[k], dR, dp)
+        inside = (s >= st.t[0]) & (s <= st.t[-1])
+        v = np.where(inside[:, None], xi[k] / span[k][:, None], 0.0)
+        return R, t, v, np.sqrt((1.0 - alpha) ** 2 + alpha**2)
 
     def chain_pose(self, grp: Group, values: dict):
         """T along the group's chain at each distinct time (nu), and for each step the map from
@@ -360,9 +448,17 @@ class Problem:
             valid[sl] = np.repeat(ok, m)
             if not want_jacobian:
                 continue
+            dt_name = f"time_offsets/{grp.interp}"
+            v_chain = None  # d(chain)/d(dt) in the chain's right tangent, per time (nu, 6)
             for (i, _), Mk in zip(grp.chain, maps):
                 Jk = (Jp @ Mk[grp.uidx]).reshape(-1, POSE_DOF)
                 e = self.graph.edge(i)
+                if e.kind == "stream" and grp.interp is not None:
+                    _, _, v, w = self.stream_interp(grp, i, values)
+                    Jk = Jk * np.repeat(w[grp.uidx], m)[:, None]  # noise of the two samples
+                    if dt_name in self.variables:
+                        Mv = np.einsum("nij,nj->ni", Mk, v)
+                        v_chain = Mv if v_chain is None else v_chain + Mv
                 if e.kind == "unknown":
                     J[sl, self.var_cols[self.pose_var_of_edge[i].name]] += Jk
                 elif e.kind == "per_sample":  # each row into the columns of its own time
@@ -376,6 +472,9 @@ class Problem:
                     Jd[sl, c : c + POSE_DOF] += Jk  # sign irrelevant: enters as J Sigma J^T
             for name, Jx in extra.items():
                 J[sl, self.var_cols[name]] += Jx.reshape(-1, self.variables[name].dim)
+            if v_chain is not None:
+                J[sl, self.var_cols[dt_name]] += np.einsum(
+                    "nmk,nk->nm", Jp, v_chain[grp.uidx]).reshape(-1, 1)
         return r, J, Jd, valid
 
     def _residual(self, grp: Group, R, t, values):

@@ -24,6 +24,10 @@ from .errors import InputError
 
 #: Observations match stream samples when their timestamps agree this closely (DESIGN §6).
 TIME_MATCH_TOL_S = 1e-6
+#: A sensor with a temporal offset sees a stream interpolated between its two samples around
+#: t + dt, but only across an interval at most this many times the stream's median sample
+#: period: a longer interval is a gap in the recording, not something to interpolate over.
+MAX_INTERP_GAP_PERIODS = 3.0
 
 Chain = tuple[tuple[int, bool], ...]
 
@@ -65,6 +69,27 @@ class FrameGraph:
         i1 = np.clip(i, 0, len(ts) - 1)
         pick = np.where(np.abs(ts[i0] - t) <= np.abs(ts[i1] - t), i0, i1)
         return np.where(np.abs(ts[pick] - t) <= TIME_MATCH_TOL_S, pick, -1)
+
+    def bracket(self, edge_index: int, s: np.ndarray):
+        """For stream times s (n,): the interval k (n,) with ``t_k <= s <= t_{k+1}`` (clipped
+        to the stream's intervals), ``alpha = (s - t_k) / (t_{k+1} - t_k)`` clipped to [0, 1] (a
+        time outside the stream holds its end sample: never extrapolated) and whether s is
+        covered (inside the stream and its interval no gap, see MAX_INTERP_GAP_PERIODS)."""
+        ts = self._by_index[edge_index].stream.t
+        s = np.atleast_1d(np.asarray(s, dtype=float))
+        if len(ts) < 2:
+            return np.zeros(s.shape, int), np.zeros(s.shape), np.zeros(s.shape, bool)
+        k = np.clip(np.searchsorted(ts, s, side="right") - 1, 0, len(ts) - 2)
+        dt = ts[k + 1] - ts[k]
+        raw = (s - ts[k]) / dt
+        gap = MAX_INTERP_GAP_PERIODS * float(np.median(np.diff(ts)))
+        covered = (raw >= 0.0) & (raw <= 1.0) & (dt <= gap)
+        return k, np.clip(raw, 0.0, 1.0), covered
+
+    def covering_streams(self, s: np.ndarray) -> np.ndarray:
+        """(len(s), n_streams) bool: which streams can be interpolated at each stream time."""
+        cols = [self.bracket(i, s)[2] for i in self.streams]
+        return np.stack(cols, axis=1) if cols else np.zeros((len(np.atleast_1d(s)), 0), bool)
 
     def active_streams(self, t: np.ndarray) -> np.ndarray:
         """(len(t), n_streams) bool: which streams have a sample at each time."""

@@ -44,6 +44,9 @@ PNP_RANSAC_PX = 3.0
 
 def initial_values(problem: Problem) -> dict:
     init: dict = {}
+    for v in problem.variables.values():  # temporal offsets start where the dataset says (0)
+        if v.kind == "time_offset":
+            init[v.name] = np.array([problem.ds.sensors[v.ref].time_offset], dtype=float)
     views = _camera_views(problem, init)
     pending = {v.name for v in problem.variables.values()}
     pending -= set(init)
@@ -181,7 +184,9 @@ def _camera_views(problem: Problem, init: dict) -> list:
             if not sel:
                 continue
             t = np.array([per_view[k][1] for k in sel])
-            view = Group.build("loop", grp.chain, t, problem.graph, label=grp.label)
+            shift = None if grp.interp is None else problem.ds.sensors[grp.interp].time_offset
+            view = Group.build("loop", grp.chain, t, problem.graph, label=grp.label,
+                               shift=shift, interp=grp.interp)
             problem.attach_sample_vars(view)
             Rm = np.stack([poses[k][0] for k in sel])
             tm = np.stack([poses[k][1] for k in sel])

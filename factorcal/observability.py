@@ -21,6 +21,7 @@ from .lie import so3_log
 #: weak / unobservable.
 ROTATION_UNIT_RAD = np.radians(1.0)
 TRANSLATION_UNIT_M = 1e-3
+TIME_OFFSET_UNIT_S = 1e-3
 SPACING_UNIT_RELATIVE = 0.01
 #: fx, fy, cx, cy in px; distortion coefficients scaled to move a corner pixel of a VGA-sized
 #: image (normalised radius ~0.6, f ~ 500 px) by about 1 px.
@@ -34,7 +35,7 @@ DISTORTION_SHARE = 0.5
 #: touches carry its effect in their own sigma).
 NUISANCE_SHARE = 0.5
 _UNIT_TEXT = {"rot": "deg", "trans": "mm", "spacing": "% of the spacing", "intrinsics": "px-units",
-              "point": "mm"}
+              "point": "mm", "time_offset": "ms"}
 #: Relative eigenvalue below which a direction is numerically singular, whatever its scale.
 SINGULAR_RELATIVE = 1e-14
 #: A part of the variables takes part in a direction when it carries this share of it.
@@ -62,6 +63,8 @@ def _scales(problem, values) -> np.ndarray:
             out[sl] = SPACING_UNIT_RELATIVE * np.maximum(np.abs(values[v.name]), 1e-9)
         elif v.kind == "intrinsics":
             out[sl] = INTRINSIC_UNITS
+        elif v.kind == "time_offset":
+            out[sl] = TIME_OFFSET_UNIT_S
         else:
             out[sl] = TRANSLATION_UNIT_M
     return out

@@ -32,6 +32,9 @@ def summary_lines(solution) -> list[str]:
         v = ", ".join(f"{x:.3f}" for x in e["value"])
         s = ", ".join(f"{x:.3f}" for x in e["std"])
         lines.append(f"points/{name}: [{v}] {unit} (1 sigma [{s}])")
+    for name, e in doc.get("time_offsets", {}).items():
+        lines.append(f"time_offsets/{name}: {e['value'] * 1e3:.2f} ms (1 sigma {e['std'] * 1e3:.2f} "
+                     "ms; stream time = observation time + offset)")
     for label, e in doc["residuals"].items():
         extra = f" {e['rms']:.3f} {e.get('unit', '')}" if "rms" in e else ""
         lines.append(f"residuals {label} ({e['source']}, {e['count']} rows):{extra}, "

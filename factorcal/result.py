@@ -63,7 +63,7 @@ def result_document(solution) -> dict:
         f"delta in T = T_est * Exp(delta), GTSAM order [rot_x, rot_y, rot_z (rad), "
         f"t_x, t_y, t_z ({unit})], child-frame axes"
     )
-    transforms, spacing, intrinsics, points = {}, {}, {}, {}
+    transforms, spacing, intrinsics, points, offsets = {}, {}, {}, {}, {}
     samples: dict = {}
     for v in problem.variables.values():
         if v.kind == "pose_sample":  # nuisance poses, one per view: counted, not listed
@@ -85,6 +85,8 @@ def result_document(solution) -> dict:
                 spacing[v.ref]["image_size"] = [int(n) for n in sensor.image_size]
         elif v.kind == "point":
             points[v.ref] = {"value": _list(x / scale), "std": _list(std / scale)}
+        elif v.kind == "time_offset":  # seconds: stream time = observation time + value
+            offsets[v.ref] = {"value": _f(x[0]), "std": _f(std[0])}
         elif v.kind == "intrinsics":
             entry = {n: _f(x[k]) for k, n in enumerate(INTRINSIC_NAMES)}
             entry["dist"] = _list(x[4:])
@@ -100,6 +102,10 @@ def result_document(solution) -> dict:
         doc["intrinsics"] = intrinsics
     if points:
         doc["points"] = points
+    if offsets:
+        doc["time_offsets"] = offsets
+        doc["time_offset_convention"] = ("seconds; an observation at time t of the sensor sees "
+                                         "the pose streams at t + value")
     residuals, outliers = {}, []
     for label, s in solution.residuals.items():
         e = {"kind": s["kind"], "source": s["source"], "count": int(s["count"])}
@@ -135,7 +141,7 @@ def result_document(solution) -> dict:
         "note": "chi2 of the whitened residuals under the final robust weights; covariances "
                 "use the same weights (IRLS at the solution)",
     }
-    doc["warnings"] = list(solution.warnings)
+    doc["warnings"] = list(getattr(problem, "warnings", [])) + list(solution.warnings)
     return doc
 
 
