@@ -36,6 +36,8 @@ def variable_error(solution, variable, truth: dict) -> np.ndarray:
         return np.asarray(truth["pixel_spacing"][variable.ref]) * MM - x
     if variable.kind == "point":
         return np.asarray(truth["points"][variable.ref]) * MM - x
+    if variable.kind == "time_offset":  # seconds
+        return np.array([truth["time_offsets"][variable.ref]]) - x
     k = truth["intrinsics"][variable.ref]
     return np.array([k["fx"], k["fy"], k["cx"], k["cy"], *k["dist"]]) - x
 
@@ -83,7 +85,8 @@ def rig_table(rig: str, runs) -> list[str]:
             err_txt = f"{terr:.3f} mm / {rerr:.3f} deg"
             std_txt = f"{tstd:.3f} mm / {rstd:.3f} deg"
         else:
-            unit, scale = {"spacing": ("mm/px", MM), "point": ("mm", MM)}.get(v.kind, ("", 1))
+            unit, scale = {"spacing": ("mm/px", MM), "point": ("mm", MM),
+                           "time_offset": ("ms", 1e-3)}.get(v.kind, ("", 1))
             rms = np.sqrt(np.mean(errs**2, axis=0)) / scale
             std = np.sqrt(np.mean([np.diag(s.covariance[v.name]) for s, _, _ in runs], 0))
             err_txt = ", ".join(f"{x:.3g}" for x in rms) + f" {unit}"

@@ -155,7 +155,8 @@ def test_dt_jacobian_matches_numerical(tmp_path):
         e[c] = 1e-9
         y1["pixel_spacing/us"] = x["pixel_spacing/us"] + e
         y2["pixel_spacing/us"] = x["pixel_spacing/us"] - e
-        num_s = (p.evaluate(y1, want_jacobian=False)[0] - p.evaluate(y2, want_jacobian=False)[0]) / 2e-9
+        num_s = (p.evaluate(y1, want_jacobian=False)[0]
+                 - p.evaluate(y2, want_jacobian=False)[0]) / 2e-9
         np.testing.assert_allclose(J[:, sl.start + c], num_s, rtol=1e-5,
                                    atol=1e-5 * np.abs(num_s).max())
 
