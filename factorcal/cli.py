@@ -56,13 +56,20 @@ def _parser() -> argparse.ArgumentParser:
     t = sub.add_parser("detect", help="segment raw images into observation CSVs: the N-wires "
                        "of an imported PLUS recording, or a checkerboard in a folder of images")
     t.add_argument("dataset", type=Path, help="dataset made by factorcal import-plus, or with "
-                   "--chessboard a folder of camera images")
+                   "--chessboard a folder of camera images, with --crosswire / --sphere one of "
+                   "B-mode PNGs named by timestamp")
     t.add_argument("--chessboard", metavar="ROWSxCOLS", help="inner corners, e.g. 6x9")
     t.add_argument("--square", type=float, help="checkerboard square (mm)")
     t.add_argument("--detector", choices=("classic", "sb"), default="classic",
                    help="classic: findChessboardCorners + cornerSubPix (OpenCV's sample); "
                    "sb: findChessboardCornersSB")
-    t.add_argument("--out", type=Path, help="with --chessboard: the dataset folder to write")
+    t.add_argument("--crosswire", action="store_true", help="IMAGES_DIR: B-mode PNGs named by "
+                   "timestamp; one cross-wire echo per frame -> --out CSV (t,u,v,quality)")
+    t.add_argument("--sphere", action="store_true", help="as --crosswire, a sphere section "
+                   "(upper arc, circle fit) -> --out CSV (t,u,v,r,quality)")
+    t.add_argument("--aspect", type=float, help="with --sphere: s_u / s_v (default 1)")
+    t.add_argument("--out", type=Path, help="with --chessboard: the dataset folder to write; "
+                   "with --crosswire / --sphere: the CSV")
     t.add_argument("--config", type=Path, help="PLUS config XML (default: the imported one)")
     t.add_argument("--sigma-px", type=float, default=1.0,
                    help="detection noise written with the observation (px, default 1)")
@@ -99,6 +106,10 @@ def main(argv=None) -> int:
             html, md = _report(args.result_dir)
             print(f"report: {html}\nsummary: {md}")
             return 0
+        if args.command == "detect" and (args.crosswire or args.sphere):
+            from .detect_us import run
+
+            return run(args)
         if args.command == "detect" and args.chessboard:
             return _detect_chessboard(args)
         if args.command == "detect":

@@ -34,10 +34,18 @@ DEFAULT_PARAMS: dict = {
     "blur_sigma": 1.5,  # Gaussian filter std
     "threshold_fraction": 0.25,  # of the blurred frame's peak
     "threshold_min": 40.0,  # absolute floor (0..255)
+    # and never below the background (median of the blurred frame) plus this many of its
+    # spreads ((75th - 50th percentile) / 0.674): speckle of log-compressed B-mode frames stays
+    # under it; on PLUS's black background it is under threshold_min (None: no such floor)
+    "threshold_snr": 5.0,
     "retry_threshold_fraction": 0.12,  # when too few echoes: once more at this fraction (None: no)
     "retry_threshold_min": 25.0,
     "close_radius": 3,  # elliptic closing kernel radius
     "min_area": 6,  # components smaller than this are speckle
+    # a component straight below a brighter one (its centroid within the brighter one's
+    # columns), at most this much deeper, is a reverberation of it (comet tail): dropped
+    # (None: kept)
+    "tail_px": 40.0,
     "max_candidates": 16,  # the strongest components considered for the pattern
     "min_strength_ratio": 0.04,  # a candidate's summed intensity >= ratio * the 9th strongest's
     "line_tol": 6.0,  # max distance of the middle echo from the line through the outer two
@@ -121,6 +129,9 @@ def find_echoes(image: np.ndarray, params: dict | None = None) -> tuple[list[Ech
     blur = cv2.GaussianBlur(f, (0, 0), s) if s > 0 else f
     peak = float(blur.max()) if blur.size else 0.0
     thr = max(float(p["threshold_min"]), float(p["threshold_fraction"]) * peak)
+    if p["threshold_snr"] is not None and blur.size:
+        med, q75 = np.percentile(blur[::2, ::2], [50.0, 75.0])
+        thr = max(thr, float(med) + float(p["threshold_snr"]) * float(q75 - med) / 0.6745)
     _, mask = cv2.threshold(blur, thr, 255, cv2.THRESH_BINARY)
     mask = mask.astype(np.uint8)
     r = int(p["close_radius"])
@@ -129,7 +140,7 @@ def find_echoes(image: np.ndarray, params: dict | None = None) -> tuple[list[Ech
         mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, k)
     n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
     weight = np.clip(blur - thr, 0, None)
-    echoes = []
+    echoes, cols = [], []  # cols: each echo's component's first and last column
     for i in range(1, n):
         x, y, w, h, area = stats[i]
         if area < p["min_area"]:
@@ -150,6 +161,13 @@ def find_echoes(image: np.ndarray, params: dict | None = None) -> tuple[list[Ech
         echoes.append(Echo(u=float(cu + x + u0), v=float(cv + y + v0), area=int(area),
                            peak=float(blur[y:y + h, x:x + w][lab].max()),
                            strength=float(tot), elongation=elong))
+        cols.append((x + u0, x + w - 1 + u0))
+    if p["tail_px"] is not None and echoes:
+        keep = [not any(e2.peak > e.peak and c2[0] <= e.u <= c2[1]
+                        and 0 < e.v - e2.v <= p["tail_px"]
+                        for e2, c2 in zip(echoes, cols))
+                for e in echoes]
+        echoes = [e for e, k in zip(echoes, keep) if k]
     echoes.sort(key=lambda e: -e.strength)
     return echoes, thr
 

@@ -1,0 +1,500 @@
+"""Cross-wire and sphere segmentation in B-mode frames (seed 002, section D), with OpenCV.
+
+Both pipelines start as the seed's: Gaussian filter, threshold, morphological closing, then
+the connected components (cross-wire) or the Canny edges of the binary image (sphere). Pixels
+are in the DESIGN §2 image frame: u along columns, v along rows, (0, 0) the centre of the
+top-left pixel.
+
+Thresholds are set from the frame itself: the background level is the median of the blurred
+frame and its spread the MAD (both robust to the few bright pixels of a fiducial), and a
+threshold is ``background + fraction * (peak - background)``, so one setting serves log-
+compressed frames of any gain.
+
+**Cross-wire** (:func:`detect_crosswire`): the components above half the contrast; a component
+that lies straight below a brighter one (within its lateral extent, less than ``tail_px``
+deeper) is part of its comet tail (reverberations) and dropped. One echo must remain, or one
+clearly the brightest: a second one within ``ambiguity_ratio`` of its contrast makes the frame
+ambiguous (rejected). The centre is the intensity-weighted centroid, over the blurred frame,
+of the pixels above ``centre_fraction`` of the contrast connected to the peak: the echo's core,
+which the (weaker) first reverberation below does not reach, so the tail does not pull it down.
+
+**Sphere** (:func:`detect_sphere`): the largest bright component's upper contour (the topmost
+Canny edge pixel of each column, the seed's "upper contour"), an algebraic circle fit (Kasa) to
+it; then the ridge of the arc (the brightest point along each ray from that centre, sub-pixel
+by a parabola) refined by a geometric fit, ``scipy.optimize.least_squares`` with a soft-L1
+loss. The edge lies outside the ridge by half the echo's width, which biases the radius; the
+ridge does not. Rejected when the arc spans less than ``min_span_deg`` or fits badly.
+
+A rejected frame returns None from the two functions (and a reason from the ``*_full`` ones);
+:func:`detect_folder` counts the reasons.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+from scipy.optimize import least_squares
+
+from .errors import InputError, Shown
+from .files import write_atomic
+
+#: :func:`detect_crosswire` parameters (pixels; fractions of the frame's contrast).
+CROSSWIRE_PARAMS: dict = {
+    "blur_sigma": 1.0,  # the seed's Gaussian filter (wider ones lower a small echo's peak)
+    "min_snr": 5.0,  # the peak must stand this many background spreads above the background
+    "segment_fraction": 0.5,  # threshold for the components, of (peak - background)
+    "centre_fraction": 0.6,  # the core whose centroid is the centre
+    "close_radius": 2,  # elliptic closing kernel radius
+    "min_area": 4,  # smaller components are speckle
+    "tail_px": 80.0,  # how far below an echo its comet tail may reach
+    "ambiguity_ratio": 0.8,  # a second echo with this fraction of the contrast: ambiguous
+    "max_elongation": 4.0,  # a core longer than this (major / minor std) is no point echo
+    "centre": "quadratic",  # 'quadratic': vertex of a paraboloid fitted at the peak (the
+    # centroid where it cannot be: saturated or flat top); 'centroid': always the centroid
+    "fit_half_width": (2, 1),  # paraboloid window: +-2 columns, +-1 row around the peak
+    "fit_half_width_saturated": (6, 2),  # when the core has saturated pixels
+    "saturated": 255,  # grey level of a saturated (clipped) pixel
+}
+
+#: :func:`detect_sphere` parameters.
+SPHERE_PARAMS: dict = {
+    "blur_sigma": 1.5,
+    "min_snr": 4.0,  # low: an empty frame is refused by the arc's width, span and fit
+    "segment_fraction": 0.4,
+    "close_radius": 3,
+    "min_width_px": 30,  # the arc's component spans at least this many columns
+    "aspect": 1.0,  # s_u / s_v: a circle of r px along u spans aspect * r px along v
+    "ridge_search_px": 8.0,  # search the ridge this far either side of the first circle
+    "ridge_fraction": 0.4,  # ridge points below this fraction of the contrast are dropped
+    "ray_step_deg": 1.0,
+    "min_points": 20,
+    "min_span_deg": 90.0,  # the fitted arc must cover at least this angle
+    "max_rms_px": 1.5,  # geometric fit residual
+    "radius_px": (15.0, 600.0),  # accepted radius range (along u)
+    "ambiguity_ratio": 0.8,  # a second arc this strong (summed contrast): ambiguous
+}
+
+
+@dataclass
+class Detection:
+    """One frame's result: ``ok`` with the centre (u, v), for a sphere the radius r along u
+    (px), and ``quality`` in [0, 1]; otherwise ``reason``. ``extra`` holds diagnostics."""
+
+    ok: bool
+    reason: str | None = None
+    u: float | None = None
+    v: float | None = None
+    r: float | None = None
+    quality: float = 0.0
+    extra: dict = field(default_factory=dict)
+
+
+def _params(defaults: dict, params: dict | None) -> dict:
+    p = dict(defaults)
+    if params:
+        unknown = set(params) - set(p)
+        if unknown:
+            raise ValueError(f"unknown parameters: {sorted(unknown)}")
+        p.update(params)
+    return p
+
+
+def _grey(image: np.ndarray) -> np.ndarray:
+    if image.ndim == 3:
+        image = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    if image.ndim != 2 or image.dtype != np.uint8:
+        raise ValueError(f"need a 2-D uint8 image, got {image.dtype} {image.shape}")
+    return image
+
+
+def _background(blur: np.ndarray) -> tuple[float, float]:
+    """Median and robust spread of a frame, the spread from the upper half of the histogram
+    ((75th - 50th percentile) / 0.674, a normal's std): acoustic shadows (the dark lower tail)
+    do not widen it, the few bright pixels of a fiducial do not move it. Floored at one grey
+    level."""
+    med, q75 = np.percentile(blur[::2, ::2], [50.0, 75.0])
+    return float(med), max(float(q75 - med) / 0.6745, 1.0)
+
+
+def _closed_mask(blur: np.ndarray, thr: float, radius: int) -> np.ndarray:
+    mask = (blur > thr).astype(np.uint8) * 255
+    if radius > 0:
+        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
+        mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, k)
+    return mask
+
+
+# --------------------------------------------------------------------------------------------
+# cross-wire
+# --------------------------------------------------------------------------------------------
+
+
+def _paraboloid_vertex(img: np.ndarray, mask: np.ndarray, pu: int, pv: int,
+                       half) -> tuple[float, float] | None:
+    """Vertex of the paraboloid ``a + b du + c dv + d du^2 + e du dv + f dv^2`` fitted (least
+    squares) to the pixels of ``img`` where ``mask`` holds, in the (2 hu + 1) x (2 hv + 1)
+    window at pixel (pu, pv); None when fewer than 8 pixels, not a maximum, or the vertex
+    leaves the window.
+
+    On a log-compressed frame a Gaussian PSF is exactly a paraboloid, so the vertex is the
+    echo's centre; a short window stays above a comet tail's first reverberation, and leaving
+    saturated pixels out of ``mask`` fits the flanks of a flat top."""
+    hu, hv = (int(x) for x in half)
+    H, W = img.shape
+    r0, r1, c0, c1 = max(pv - hv, 0), min(pv + hv + 1, H), max(pu - hu, 0), min(pu + hu + 1, W)
+    m = mask[r0:r1, c0:c1]
+    if m.sum() < 8:
+        return None
+    y, x = np.mgrid[r0 - pv:r1 - pv, c0 - pu:c1 - pu]
+    x, y = x[m].astype(np.float64), y[m].astype(np.float64)
+    z = img[r0:r1, c0:c1][m].astype(np.float64)
+    A = np.column_stack([np.ones_like(x), x, y, x * x, x * y, y * y])
+    sol, _, rank, _ = np.linalg.lstsq(A, z, rcond=None)
+    if rank < 6:
+        return None
+    _, bb, cc, d, e, f = sol
+    Hm = np.array([[2 * d, e], [e, 2 * f]])
+    if not (Hm[0, 0] < 0 and np.linalg.det(Hm) > 0):
+        return None
+    du, dv = np.linalg.solve(Hm, [-bb, -cc])
+    if abs(du) > hu or abs(dv) > hv:
+        return None
+    return float(pu + du), float(pv + dv)
+
+
+def detect_crosswire_full(image: np.ndarray, params: dict | None = None) -> Detection:
+    """The cross-wire echo of one frame (uint8, H x W): a :class:`Detection`."""
+    p = _params(CROSSWIRE_PARAMS, params)
+    img = _grey(image).astype(np.float32)
+    blur = cv2.GaussianBlur(img, (0, 0), p["blur_sigma"])
+    bg, spread = _background(blur)
+    peak = float(blur.max())
+    snr = (peak - bg) / spread
+    if snr < p["min_snr"]:
+        return Detection(False, f"no echo: peak {snr:.1f} background spreads above it")
+    contrast = peak - bg
+    thr = bg + p["segment_fraction"] * contrast
+    mask = _closed_mask(blur, thr, p["close_radius"])
+    n, labels, stats, cents = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    comps = []
+    for i in range(1, n):
+        x, y, w, h, area = stats[i]
+        if area < p["min_area"]:
+            continue
+        sub = blur[y:y + h, x:x + w]
+        lab = labels[y:y + h, x:x + w] == i
+        k = np.argmax(np.where(lab, sub, -np.inf))
+        ky, kx = np.unravel_index(k, sub.shape)
+        comps.append({"label": i, "peak": float(sub[ky, kx]), "u": float(x + kx),
+                      "v": float(y + ky), "x0": x, "x1": x + w, "area": int(area)})
+    if not comps:
+        return Detection(False, "no echo: no component above the threshold")
+    comps.sort(key=lambda c: -c["peak"])
+    # drop comet tails: components straight below a brighter echo, within tail_px
+    echoes = []
+    for c in comps:
+        if any(e["x0"] - 2 <= c["u"] <= e["x1"] + 2 and 0 < c["v"] - e["v"] <= p["tail_px"]
+               for e in echoes + [d for d in comps if d["peak"] > c["peak"]]):
+            continue
+        echoes.append(c)
+    best = echoes[0]
+    second = (echoes[1]["peak"] - bg) / contrast if len(echoes) > 1 else 0.0
+    if second >= p["ambiguity_ratio"]:
+        return Detection(False, f"ambiguous: {len(echoes)} echoes, the second at "
+                         f"{second:.2f} of the first's contrast",
+                         extra={"echoes": [(e["u"], e["v"]) for e in echoes]})
+    # the core: pixels of the raw frame above centre_fraction of the contrast, 4-connected to
+    # the peak (the valley above the first reverberation cuts the tail off at this threshold;
+    # in the blurred frame it is filled in)
+    ui, vi = int(best["u"]), int(best["v"])
+    H, W = img.shape
+    r0, c0 = max(vi - 2, 0), max(ui - 2, 0)
+    loc = img[r0:vi + 3, c0:ui + 3]
+    kv, ku = np.unravel_index(np.argmax(loc), loc.shape)
+    pu, pv = int(c0 + ku), int(r0 + kv)
+    rad = int(max(12, 6 * p["blur_sigma"]))
+    x0, y0 = max(pu - 3 * rad, 0), max(pv - rad, 0)
+    win = img[y0:pv + rad + 1, x0:pu + 3 * rad + 1]
+    thr_c = bg + p["centre_fraction"] * (float(img[pv, pu]) - bg)
+    _, core_lab = cv2.connectedComponents((win > thr_c).astype(np.uint8), connectivity=4)
+    core = core_lab == core_lab[pv - y0, pu - x0]
+    wt = np.where(core, win - thr_c, 0.0).astype(np.float64)
+    tot = wt.sum()
+    yy, xx = np.mgrid[0:win.shape[0], 0:win.shape[1]]
+    cu, cv = (wt * xx).sum() / tot, (wt * yy).sum() / tot
+    cov = np.array([[(wt * (xx - cu) ** 2).sum(), (wt * (xx - cu) * (yy - cv)).sum()],
+                    [(wt * (xx - cu) * (yy - cv)).sum(), (wt * (yy - cv) ** 2).sum()]]) / tot
+    ev = np.linalg.eigvalsh(cov)
+    elong = float(np.sqrt(ev[1] / max(ev[0], 1e-9)))
+    if elong > p["max_elongation"]:
+        return Detection(False, f"not a point: core {elong:.1f} times longer than wide")
+    u_c, v_c = float(cu + x0), float(cv + y0)
+    method = "centroid"
+    if p["centre"] == "quadratic":
+        core_full = np.zeros(img.shape, bool)
+        core_full[y0:y0 + win.shape[0], x0:x0 + win.shape[1]] = core
+        usable = core_full & (img < p["saturated"])
+        half = p["fit_half_width"]
+        if not (core_full & ~usable).any():
+            fit = _paraboloid_vertex(img, usable, pu, pv, half)
+        else:  # a flat top: fit its flanks, further out
+            fit = _paraboloid_vertex(img, usable, pu, pv, p["fit_half_width_saturated"])
+        if fit is not None:
+            u_c, v_c = fit
+            method = "quadratic"
+    # quality: contrast (0 at the detection limit) x isolation (0 when a second echo is as
+    # bright) x shape (0 at the elongation limit)
+    q = ((1.0 - (p["min_snr"] / snr) ** 2) * (1.0 - second)
+         * min(1.0, 2.0 * (p["max_elongation"] - elong) / (p["max_elongation"] - 1.0)))
+    return Detection(True, None, u=u_c, v=v_c,
+                     quality=float(np.clip(q, 0.0, 1.0)),
+                     extra={"snr": snr, "second": second, "elongation": elong, "centre": method,
+                            "echoes": len(echoes), "tails": len(comps) - len(echoes)})
+
+
+def detect_crosswire(image: np.ndarray, params: dict | None = None):
+    """``(u, v, quality)`` of the cross-wire echo of one uint8 frame, or None when there is
+    none or it is ambiguous (see the module docstring)."""
+    d = detect_crosswire_full(image, params)
+    return (d.u, d.v, d.quality) if d.ok else None
+
+
+# --------------------------------------------------------------------------------------------
+# sphere
+# --------------------------------------------------------------------------------------------
+
+
+def fit_circle_kasa(x: np.ndarray, y: np.ndarray) -> tuple[float, float, float]:
+    """Algebraic circle fit (Kasa): least squares of ``x^2 + y^2 + a x + b y + c = 0``.
+    Returns (xc, yc, r)."""
+    A = np.column_stack([x, y, np.ones_like(x)])
+    sol, *_ = np.linalg.lstsq(A, -(x ** 2 + y ** 2), rcond=None)
+    xc, yc = -sol[0] / 2, -sol[1] / 2
+    return float(xc), float(yc), float(np.sqrt(max(xc ** 2 + yc ** 2 - sol[2], 0.0)))
+
+
+def fit_circle_geometric(x: np.ndarray, y: np.ndarray, start, f_scale: float = 1.0):
+    """Geometric circle fit from ``start`` = (xc, yc, r): minimises the robust (soft-L1, scale
+    ``f_scale`` px) sum of ``(|p_i - c| - r)^2``. Returns ((xc, yc, r), residuals)."""
+
+    def res(q):
+        return np.hypot(x - q[0], y - q[1]) - q[2]
+
+    def jac(q):
+        d = np.maximum(np.hypot(x - q[0], y - q[1]), 1e-12)
+        return np.column_stack([-(x - q[0]) / d, -(y - q[1]) / d, -np.ones_like(x)])
+
+    sol = least_squares(res, np.asarray(start, float), jac=jac, loss="soft_l1", f_scale=f_scale)
+    return tuple(float(v) for v in sol.x), res(sol.x)
+
+
+def _upper_contour(mask_comp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The topmost Canny edge pixel of each column of a binary component."""
+    edges = cv2.Canny(mask_comp, 50, 150)
+    has = edges.any(axis=0)
+    cols = np.flatnonzero(has)
+    rows = np.argmax(edges[:, cols] > 0, axis=0)
+    return cols.astype(float), rows.astype(float)
+
+
+def detect_sphere_full(image: np.ndarray, params: dict | None = None) -> Detection:
+    """The sphere section of one frame (uint8, H x W): a :class:`Detection` with the circle's
+    centre (u, v) and radius r along u (px)."""
+    p = _params(SPHERE_PARAMS, params)
+    img = _grey(image).astype(np.float32)
+    blur = cv2.GaussianBlur(img, (0, 0), p["blur_sigma"])
+    bg, spread = _background(blur)
+    peak = float(blur.max())
+    snr = (peak - bg) / spread
+    if snr < p["min_snr"]:
+        return Detection(False, f"no arc: peak {snr:.1f} background spreads above it")
+    contrast = peak - bg
+    thr = bg + p["segment_fraction"] * contrast
+    mask = _closed_mask(blur, thr, p["close_radius"])
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    strength = np.zeros(n)
+    for i in range(1, n):
+        if stats[i, cv2.CC_STAT_WIDTH] >= p["min_width_px"]:
+            x, y, w, h, _ = stats[i]
+            lab = labels[y:y + h, x:x + w] == i
+            strength[i] = float(np.clip(blur[y:y + h, x:x + w][lab] - thr, 0, None).sum())
+    order = np.argsort(-strength)
+    if n < 2 or strength[order[0]] <= 0:
+        return Detection(False, f"no arc: no component {p['min_width_px']} px wide")
+    best = int(order[0])
+    second = strength[order[1]] / strength[best] if n > 2 else 0.0
+    if second >= p["ambiguity_ratio"]:
+        return Detection(False, f"ambiguous: a second arc at {second:.2f} of the first")
+    a = float(p["aspect"])
+    cu, cv_ = _upper_contour((labels == best).astype(np.uint8) * 255)
+    if len(cu) < p["min_points"]:
+        return Detection(False, f"arc too short: {len(cu)} contour columns")
+    # circle space: v scaled by 1 / aspect, where the section is a circle of radius r
+    uc, wc, r0 = fit_circle_kasa(cu, cv_ / a)
+    # ridge along rays from the first centre, over the upper half
+    ang = np.radians(np.arange(-180.0, 0.0 + 1e-9, p["ray_step_deg"]))  # -90: straight up
+    ds = np.arange(-p["ridge_search_px"], p["ridge_search_px"] + 0.25, 0.5)
+    rr = r0 + ds
+    map_u = (uc + np.cos(ang)[:, None] * rr[None, :]).astype(np.float32)
+    map_v = ((wc + np.sin(ang)[:, None] * rr[None, :]) * a).astype(np.float32)
+    prof = cv2.remap(blur, map_u, map_v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                     borderValue=float("nan"))
+    H, W = blur.shape
+    inside = (map_u >= 0).all(1) & (map_u <= W - 1).all(1) & (map_v >= 0).all(1) & (
+        map_v <= H - 1).all(1)
+    k = np.nanargmax(np.where(np.isnan(prof), -np.inf, prof), axis=1)
+    ok = inside & (k > 0) & (k < len(ds) - 1)
+    ok &= prof[np.arange(len(ang)), k] > bg + p["ridge_fraction"] * contrast
+    idx = np.flatnonzero(ok)
+    if len(idx) < p["min_points"]:
+        return Detection(False, f"arc too short: {len(idx)} ridge points")
+    y0, y1, y2 = (prof[idx, k[idx] + j] for j in (-1, 0, 1))
+    den = y0 - 2 * y1 + y2
+    off = np.where(den < 0, 0.5 * (y0 - y2) / np.where(den < 0, den, -1.0), 0.0)
+    rho = r0 + ds[k[idx]] + np.clip(off, -0.5, 0.5) * (ds[1] - ds[0])
+    px = uc + np.cos(ang[idx]) * rho
+    py = wc + np.sin(ang[idx]) * rho
+    (uf, wf, rf), res = fit_circle_geometric(px, py, (uc, wc, r0))
+    inl = np.abs(res) < 3.0
+    if inl.sum() < p["min_points"]:
+        return Detection(False, f"arc too short: {int(inl.sum())} inlier ridge points")
+    phi = np.degrees(np.arctan2(py[inl] - wf, px[inl] - uf))
+    span = float(phi.max() - phi.min())
+    rms = float(np.sqrt(np.mean(res[inl] ** 2)))
+    extra = {"span_deg": span, "rms_px": rms, "points": int(inl.sum()), "snr": snr,
+             "second": second, "kasa": (uc, wc * a, r0)}
+    if span < p["min_span_deg"]:
+        return Detection(False, f"arc too short: {span:.0f} deg of {p['min_span_deg']:.0f}",
+                         extra=extra)
+    if rms > p["max_rms_px"]:
+        return Detection(False, f"bad fit: {rms:.2f} px rms", extra=extra)
+    lo, hi = p["radius_px"]
+    if not lo <= rf <= hi:
+        return Detection(False, f"radius {rf:.0f} px outside [{lo:.0f}, {hi:.0f}]", extra=extra)
+    # quality: arc span (1 from a half circle) x fit x contrast x isolation
+    q = (min(1.0, span / 180.0) * np.exp(-rms / p["max_rms_px"])
+         * (1.0 - (p["min_snr"] / snr) ** 2) * (1.0 - second))
+    return Detection(True, None, u=uf, v=wf * a, r=rf, quality=float(np.clip(q, 0, 1)),
+                     extra=extra)
+
+
+def detect_sphere(image: np.ndarray, params: dict | None = None):
+    """``(u, v, r, quality)`` of the sphere section of one uint8 frame (centre and radius
+    along u in px), or None when the arc is missing, too short, ambiguous or fits badly."""
+    d = detect_sphere_full(image, params)
+    return (d.u, d.v, d.r, d.quality) if d.ok else None
+
+
+# --------------------------------------------------------------------------------------------
+# folders and files
+# --------------------------------------------------------------------------------------------
+
+DETECTORS = {"crosswire": detect_crosswire_full, "sphere": detect_sphere_full}
+
+
+def _frames(images_dir: Path) -> list[tuple[str, Path]]:
+    """The ``<t>.png`` frames of a folder as (t text, path), in time order."""
+    if not images_dir.is_dir():
+        raise InputError(str(images_dir), "images", "a folder of PNGs named by timestamp",
+                         Shown("not a folder"))
+    out = []
+    for f in images_dir.iterdir():
+        if f.suffix.lower() != ".png" or not f.is_file():
+            continue
+        try:
+            t = float(f.stem)
+        except ValueError:
+            t = float("nan")
+        if not np.isfinite(t):
+            raise InputError(str(f), "images", "PNG files named by their timestamp in seconds "
+                             "(e.g. 12.345.png)", Shown(f.name))
+        out.append((t, f.stem, f))
+    if not out:
+        raise InputError(str(images_dir), "images", "a folder of PNGs named by timestamp",
+                         Shown("no PNG files"))
+    out.sort()
+    return [(s, f) for _, s, f in out]
+
+
+def detect_folder(images_dir, kind: str, quiet: bool = False, params: dict | None = None):
+    """Detect a cross-wire (``kind='crosswire'``) or a sphere (``'sphere'``) in every
+    ``<t>.png`` of a folder.
+
+    Returns ``rows`` and a summary. A row is ``(t, u, v, quality)`` or, for a sphere,
+    ``(t, u, v, r, quality)``, t the file name's text (as the dataset's streams write it).
+    Summary: frames, found, rejected, reasons (reason kind -> count), rejected_frames
+    (t -> reason), ms_per_frame (segmentation alone) and ms_read_per_frame (PNG decoding).
+    """
+    from tqdm import tqdm
+
+    if kind not in DETECTORS:
+        raise ValueError(f"kind must be one of {sorted(DETECTORS)}, got {kind!r}")
+    det_fn = DETECTORS[kind]
+    frames = _frames(Path(images_dir))
+    rows, reasons, rejected = [], Counter(), {}
+    t_read = t_det = 0.0
+    for t, f in tqdm(frames, desc=f"detect {kind}", unit="frame", disable=quiet, leave=False):
+        t0 = time.perf_counter()
+        img = cv2.imread(str(f), cv2.IMREAD_GRAYSCALE)
+        t1 = time.perf_counter()
+        if img is None:
+            raise InputError(str(f), "image", "a PNG image OpenCV can read",
+                             Shown("a file that is not an image"))
+        d = det_fn(img, params)
+        t_det += time.perf_counter() - t1
+        t_read += t1 - t0
+        if not d.ok:
+            reasons[d.reason.split(":")[0]] += 1
+            rejected[t] = d.reason
+            continue
+        rows.append((t, d.u, d.v, d.quality) if kind == "crosswire"
+                    else (t, d.u, d.v, d.r, d.quality))
+    n = len(frames)
+    return rows, {"frames": n, "found": len(rows), "rejected": len(rejected),
+                  "reasons": dict(reasons), "rejected_frames": rejected,
+                  "ms_per_frame": 1e3 * t_det / n, "ms_read_per_frame": 1e3 * t_read / n}
+
+
+def write_observation_csv(rows, path) -> Path:
+    """Write detected rows as an observation CSV (atomically): ``t,u,v,quality`` for
+    cross-wire rows, ``t,u,v,r,quality`` for sphere rows (u, v, r in px, 4 decimals)."""
+    path = Path(path)
+    sphere = bool(rows) and len(rows[0]) == 5
+    lines = ["t,u,v,r,quality" if sphere else "t,u,v,quality"]
+    for row in rows:
+        t, vals = row[0], row[1:]
+        lines.append(",".join([str(t), *(f"{x:.4f}" for x in vals)]))
+    write_atomic(path, "\n".join(lines) + "\n")
+    return path
+
+
+def run(args) -> int:
+    """``factorcal detect IMAGES_DIR --crosswire|--sphere --out FILE.csv``."""
+    from .errors import Finding
+
+    kind = "crosswire" if args.crosswire else "sphere"
+    if args.crosswire and args.sphere:
+        raise InputError("command line", "--crosswire / --sphere", "one of the two",
+                         Finding("both were given"))
+    if args.out is None:
+        raise InputError("command line", "--out", "the observation CSV to write",
+                         Finding("missing"))
+    params = {"aspect": args.aspect} if kind == "sphere" and args.aspect else None
+    rows, s = detect_folder(args.dataset, kind, quiet=args.quiet, params=params)
+    write_observation_csv(rows, args.out)
+    print(f"{kind} found in {s['found']} of {s['frames']} frames "
+          f"({s['ms_per_frame']:.1f} ms per frame)")
+    for reason, count in s["reasons"].items():
+        print(f"  rejected ({reason}): {count}")
+    print(f"observations: {args.out}")
+    return 0
+
+
+__all__ = ["detect_crosswire", "detect_crosswire_full", "detect_sphere", "detect_sphere_full",
+           "detect_folder", "write_observation_csv", "fit_circle_kasa", "fit_circle_geometric",
+           "CROSSWIRE_PARAMS", "SPHERE_PARAMS", "Detection", "run"]
