@@ -6,17 +6,23 @@ are in the DESIGN §2 image frame: u along columns, v along rows, (0, 0) the cen
 top-left pixel.
 
 Thresholds are set from the frame itself: the background level is the median of the blurred
-frame and its spread the MAD (both robust to the few bright pixels of a fiducial), and a
-threshold is ``background + fraction * (peak - background)``, so one setting serves log-
-compressed frames of any gain.
+frame and its spread comes from the upper half of its histogram (both robust to the few bright
+pixels of a fiducial, the spread also to dark acoustic shadows); a frame whose peak is less
+than ``min_snr`` spreads above the background holds no fiducial, and a threshold is
+``background + fraction * (peak - background)``, so one setting serves log-compressed frames
+of any gain.
 
 **Cross-wire** (:func:`detect_crosswire`): the components above half the contrast; a component
-that lies straight below a brighter one (within its lateral extent, less than ``tail_px``
-deeper) is part of its comet tail (reverberations) and dropped. One echo must remain, or one
-clearly the brightest: a second one within ``ambiguity_ratio`` of its contrast makes the frame
-ambiguous (rejected). The centre is the intensity-weighted centroid, over the blurred frame,
-of the pixels above ``centre_fraction`` of the contrast connected to the peak: the echo's core,
-which the (weaker) first reverberation below does not reach, so the tail does not pull it down.
+that lies straight below a brighter one (within its columns, less than ``tail_px`` deeper) is
+part of its comet tail (reverberations) and dropped; so is, by the same rule, a genuine second
+echo straight below the first. One echo must remain, or one clearly the brightest: a second one
+within ``ambiguity_ratio`` of its contrast makes the frame ambiguous (rejected). The centre is
+the vertex of a paraboloid fitted to the raw frame at the echo's peak (+-2 columns, +-1 row):
+on a log-compressed frame a Gaussian PSF is exactly a paraboloid, and the window stays above
+the first reverberation. A saturated (flat) top is fitted on its unsaturated flanks in a wider
+window, restricted to the echo's core (the pixels above ``centre_fraction`` of the contrast
+4-connected to the peak, which the valley above the first reverberation cuts off from the
+tail); where no paraboloid fits, the intensity-weighted centroid of that core is the centre.
 
 **Sphere** (:func:`detect_sphere`): the largest bright component's upper contour (the topmost
 Canny edge pixel of each column, the seed's "upper contour"), an algebraic circle fit (Kasa) to
@@ -222,6 +228,8 @@ def detect_crosswire_full(image: np.ndarray, params: dict | None = None) -> Dete
     win = img[y0:pv + rad + 1, x0:pu + 3 * rad + 1]
     thr_c = bg + p["centre_fraction"] * (float(img[pv, pu]) - bg)
     _, core_lab = cv2.connectedComponents((win > thr_c).astype(np.uint8), connectivity=4)
+    if core_lab[pv - y0, pu - x0] == 0:
+        return Detection(False, "no echo: the peak is not above the core threshold")
     core = core_lab == core_lab[pv - y0, pu - x0]
     wt = np.where(core, win - thr_c, 0.0).astype(np.float64)
     tot = wt.sum()
@@ -498,3 +506,52 @@ def run(args) -> int:
 __all__ = ["detect_crosswire", "detect_crosswire_full", "detect_sphere", "detect_sphere_full",
            "detect_folder", "write_observation_csv", "fit_circle_kasa", "fit_circle_geometric",
            "CROSSWIRE_PARAMS", "SPHERE_PARAMS", "Detection", "run"]
+
+
+def benchmark(n: int = 50, seed: int = 0) -> dict:
+    """Segmentation time per 640 x 480 frame (ms, median over ``n`` rendered frames; wall
+    clock and this process's CPU time, which a loaded machine inflates less) of each phantom:
+    cross-wire and sphere (this module), Z phantom (9 wires, detect_wires with its defaults and
+    with the B-mode parameters); and how often each found its fiducials."""
+    from factorcal.datasets.bmode import render_frame
+    from factorcal.detect_wires import detect_frame
+
+    rng = np.random.default_rng(seed)
+    aspect = 0.095 / 0.105
+    zph = [(214.0 + 105.0 * k + rng.uniform(-1, 1), 190.0 + 96.0 * j) for j in range(3)
+           for k in range(3)]
+    cases = {
+        "crosswire": (lambda: render_frame(points_px=[(rng.uniform(100, 540),
+                                                       rng.uniform(80, 400))], rng=rng),
+                      lambda im: detect_crosswire(im) is not None),
+        "sphere": (lambda: render_frame(circles_px=[(rng.uniform(250, 390), 300.0,
+                                                     rng.uniform(100, 158))], rng=rng,
+                                        aspect=aspect),
+                   lambda im: detect_sphere(im, {"aspect": aspect}) is not None),
+        "zphantom (detect_wires defaults)": (
+            lambda: render_frame(points_px=zph, rng=rng),
+            lambda im: detect_frame(im, 3).ok),
+        "zphantom (detect_wires, B-mode params)": (
+            lambda: render_frame(points_px=zph, rng=rng),
+            lambda im: detect_frame(im, 3, {"blur_sigma": 1.0, "close_radius": 1}).ok),
+    }
+    out = {}
+    for name, (make, det) in cases.items():
+        frames = [make() for _ in range(n)]
+        ms, cpu, found = [], [], 0
+        for im in frames:
+            t0, c0 = time.perf_counter(), time.process_time()
+            found += bool(det(im))
+            ms.append(1e3 * (time.perf_counter() - t0))
+            cpu.append(1e3 * (time.process_time() - c0))
+        out[name] = {"ms_per_frame": float(np.median(ms)), "cpu_ms_per_frame":
+                     float(np.median(cpu)), "found": found, "frames": n}
+    return out
+
+
+if __name__ == "__main__":  # python -m factorcal.detect_us [N]
+    import sys
+
+    for name, r in benchmark(int(sys.argv[1]) if len(sys.argv) > 1 else 50).items():
+        print(f"{name:40s} {r['ms_per_frame']:6.1f} ms/frame (CPU {r['cpu_ms_per_frame']:5.1f})"
+              f"  found {r['found']}/{r['frames']}")
