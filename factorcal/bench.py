@@ -493,11 +493,11 @@ def detection_speed(workdir: Path) -> list[dict]:
         seq = read_sequence(seq_path)
         imgs = [seq.images[k] for k in range(min(len(seq), 60))]
         rows.append(_time_frames("N-wire (PLUS fCal 2.0, real)", imgs, detect_frame))
-    try:
-        from factorcal.datasets import bmode
-        from . import detect_us
-    except ImportError:
-        return rows
+    import cv2
+
+    from factorcal.datasets import bmode
+
+    from . import detect_us
     rng = np.random.default_rng(0)
     pts = [(rng.uniform(200, 440), rng.uniform(150, 350)) for _ in range(30)]
     rows.append(_time_frames("cross-wire (rendered 640x480)",
@@ -507,7 +507,18 @@ def detection_speed(workdir: Path) -> list[dict]:
     rows.append(_time_frames("sphere (rendered 640x480)",
                              [bmode.render_frame(circles_px=[c], rng=rng) for c in circ],
                              detect_us.detect_sphere))
+    # Z phantom: the zphantom_tracked rig's own wire pixels, rendered
+    from .detect_wires import detect_frame
+    d = simulate("zphantom_tracked", Path(workdir) / "zph_render", seed=0, n=30)
+    bmode.render_observations(d, quiet=True)
+    imgs = [cv2.imread(str(f), cv2.IMREAD_GRAYSCALE) for f in sorted((d / "images").glob("*.png"))]
+    rows.append(_time_frames("Z phantom (rendered 640x480)", imgs,
+                             lambda im: detect_frame(im, params=BMODE_WIRE_PARAMS)))
     return rows
+
+
+#: detect_wires settings for the renderer's B-mode frames (finer blur and closing than PLUS's)
+BMODE_WIRE_PARAMS = {"blur_sigma": 1.0, "close_radius": 1, "wire_order": "left_to_right"}
 
 
 def _time_frames(name, images, fn) -> dict:
