@@ -7,12 +7,15 @@ expected; never a traceback).
 from __future__ import annotations
 
 import argparse
+import contextlib
+import os
 import sys
 from pathlib import Path
 
 from .errors import Finding
 
 EXIT_BAD_INPUT = 2
+QUIET_HELP = "nothing on stdout and no progress bar (warnings and errors still on stderr)"
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -26,7 +29,9 @@ def _parser() -> argparse.ArgumentParser:
     c = sub.add_parser("calibrate", help="solve a factorcal-dataset/1 directory")
     c.add_argument("dataset", type=Path, help="dataset directory (with dataset.yaml)")
     c.add_argument("--out", type=Path, required=True, help="output directory for result.yaml")
-    c.add_argument("--quiet", action="store_true", help="print only the result path")
+    c.add_argument("--quiet", action="store_true", help=QUIET_HELP)
+    c.add_argument("--validate", type=Path, metavar="DATASET_DIR",
+                   help="held-out dataset: validation figures in the report")
     c.add_argument("--robust", default="trim", choices=("trim", "huber", "cauchy", "none"),
                    help="robust kernel: trim (default; Huber, then rows beyond the 99.9 %% "
                    "bound of the stated noise rejected), huber, cauchy (from the Huber "
@@ -37,6 +42,7 @@ def _parser() -> argparse.ArgumentParser:
                    "dual_robot or tracker_robot")
     s.add_argument("out_dir", type=Path)
     s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--quiet", action="store_true", help=QUIET_HELP)
 
     e = sub.add_parser("export", help="write a result in a format other tools read")
     e.add_argument("result", type=Path, help="result.yaml (or the folder holding it)")
@@ -44,14 +50,19 @@ def _parser() -> argparse.ArgumentParser:
                    help="plus, easy_handeye, easy_handeye2, ros1, ros2, urdf, itk or json")
     e.add_argument("--transform", help="which T_parent_child (default: the obvious one)")
     e.add_argument("--out", type=Path, help="output file (default: beside the result)")
+    e.add_argument("--quiet", action="store_true", help=QUIET_HELP)
 
     i = sub.add_parser("import-plus", help="turn a PLUS recording into a factorcal dataset")
     i.add_argument("config", type=Path, help="PLUS device-set config XML")
     i.add_argument("sequence", type=Path, help="PLUS sequence metafile (.igs.mha / .seq.mha)")
     i.add_argument("out_dir", type=Path)
+    i.add_argument("--quiet", action="store_true", help=QUIET_HELP)
 
     r = sub.add_parser("report", help="write report.html (figures embedded) and report.md")
     r.add_argument("result_dir", type=Path, help="folder holding result.yaml")
+    r.add_argument("--validate", type=Path, metavar="DATASET_DIR",
+                   help="held-out dataset: validation figures in the report")
+    r.add_argument("--quiet", action="store_true", help=QUIET_HELP)
 
     t = sub.add_parser("detect", help="segment raw images into observation CSVs: the N-wires "
                        "of an imported PLUS recording, or a checkerboard in a folder of images")
@@ -66,21 +77,29 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--config", type=Path, help="PLUS config XML (default: the imported one)")
     t.add_argument("--sigma-px", type=float, default=1.0,
                    help="detection noise written with the observation (px, default 1)")
-    t.add_argument("--quiet", action="store_true", help="no progress bar")
+    t.add_argument("--quiet", action="store_true", help=QUIET_HELP)
 
     d = sub.add_parser("demo", help="calibrate the bundled default dataset")
     d.add_argument("--out", type=Path, default=Path("factorcal-demo"),
                    help="output directory (default ./factorcal-demo)")
+    d.add_argument("--quiet", action="store_true", help=QUIET_HELP)
     return p
 
 
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
+    if args.quiet:  # one switch for every command: stdout stays empty (stderr does not)
+        with open(os.devnull, "w") as null, contextlib.redirect_stdout(null):
+            return _main(args)
+    return _main(args)
+
+
+def _main(args) -> int:
     from .errors import InputError
 
     try:
         if args.command == "calibrate":
-            return _calibrate(args.dataset, args.out, args.quiet, args.robust)
+            return _calibrate(args.dataset, args.out, args.quiet, args.robust, args.validate)
         if args.command == "simulate":
             return _simulate(args.rig, args.out_dir, args.seed)
         if args.command == "export":
@@ -96,7 +115,7 @@ def main(argv=None) -> int:
             print(f"dataset: {out / 'dataset.yaml'}")
             return 0
         if args.command == "report":
-            html, md = _report(args.result_dir)
+            html, md = _report(args.result_dir, args.validate)
             print(f"report: {html}\nsummary: {md}")
             return 0
         if args.command == "detect" and args.chessboard:
@@ -115,54 +134,31 @@ def main(argv=None) -> int:
         if args.command == "demo":
             from factorcal.datasets import default_dataset
 
-            return _calibrate(default_dataset(), args.out, False)
+            return _calibrate(default_dataset(), args.out, args.quiet)
     except InputError as err:
         print(f"factorcal: error: {err}", file=sys.stderr)
         return EXIT_BAD_INPUT
     return 1
 
 
-def _calibrate(dataset: Path, out: Path, quiet: bool, robust: str = "trim") -> int:
-    from .report import summary_lines
+def _calibrate(dataset: Path, out: Path, quiet: bool, robust: str = "trim",
+               validate: Path | None = None) -> int:
+    from .pipeline import with_observations
+    from .report import summary_lines, write_diagnostics
     from .result import write_result
     from .solve import calibrate
 
-    solution = calibrate(_with_observations(dataset, out, quiet), robust=robust)
+    solution = calibrate(with_observations(dataset, out, quiet=quiet, log=print), robust=robust)
     path = write_result(solution, out)
-    html, _ = _report(out)
-    if not quiet:
-        for line in summary_lines(solution):
-            print(line)
-        print(f"report: {html}")
+    write_diagnostics(solution, out)
+    html, _ = _report(out, validate)
+    for line in summary_lines(solution):
+        print(line)
+    print(f"report: {html}")
     for line in solution.warnings:
         print(f"warning: {line}", file=sys.stderr)
     print(f"result: {path}")
     return 0
-
-
-def _with_observations(dataset: Path, out: Path, quiet: bool) -> Path:
-    """A dataset that still needs detection (raw PLUS images, no observations) is copied to
-    OUT/dataset and segmented there: one command from recording to result, the input left as
-    it is."""
-    import shutil
-
-    from .dataset import load_dataset
-
-    ds = load_dataset(dataset)
-    if ds.observations or ds.images is None or ds.images.suffix.lower() != ".mha":
-        return dataset
-    from .detect_wires import write_observations
-
-    from .files import atomic_dir
-
-    work = out / "dataset"
-    with atomic_dir(work) as tmp:
-        shutil.copytree(dataset, tmp, dirs_exist_ok=True)
-        summary = write_observations(tmp, progress=not quiet)
-    if not quiet:
-        print(f"detected: all wires in {summary['found']} of {summary['usable']} frames "
-              f"-> {work / summary['file']}")
-    return work
 
 
 def _detect_chessboard(args) -> int:
@@ -185,14 +181,20 @@ def _detect_chessboard(args) -> int:
     return 0
 
 
-def _report(result_dir: Path):
+def _report(result_dir: Path, validate: Path | None = None):
     from .errors import InputError
     from .report_html import write_report
 
     if not (Path(result_dir) / "result.yaml").is_file():
         raise InputError(str(result_dir), "result.yaml", "a folder holding result.yaml",
                          Finding("there is none"))
-    return write_report(result_dir)
+    validation = None
+    if validate is not None:
+        from .report import validation_metrics, write_validation
+
+        validation = validation_metrics(Path(result_dir) / "result.yaml", validate)
+        write_validation(validation, result_dir)
+    return write_report(result_dir, validation=validation)
 
 
 def _simulate(rig: str, out_dir: Path, seed: int) -> int:

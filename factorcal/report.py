@@ -37,3 +37,306 @@ def summary_lines(solution) -> list[str]:
         lines.append(f"residuals {label} ({e['source']}, {e['count']} rows):{extra}, "
                      f"whitened rms {e['rms_whitened']:.3f}")
     return lines
+
+
+# ---------------------------------------------------------------------------------------------
+# per-row residual diagnostics, written beside result.yaml
+# ---------------------------------------------------------------------------------------------
+
+#: Per-row whitened residuals of a solve (written by ``factorcal calibrate`` beside
+#: result.yaml). Columns: observation (the result's residual label), kind, file (the CSV, or
+#: ``transforms[i]`` for a pose loop), line (1-based line of the row in file; 0 for a loop),
+#: t (s), sample (index of t among the observation's distinct times, from 0), item (wire or
+#: corner index; 0 when there is none), weight (final robust weight), outlier (0/1), z (the
+#: row's whitened norm sqrt(sum z_k^2)) and z1..z6 (each residual component divided by its
+#: marginal std, measurement and stream noise; empty beyond the row's dimension). Rows in the
+#: result's canonical order: per observation, by t then item.
+RESIDUALS_FILE = "residuals.csv"
+#: chi^2 consistency per observation (YAML): chi2, dof, chi2_per_dof, band [lo, hi] of a
+#: correct model at probability ``probability``, p_value (chi^2 this large or larger), verdict.
+CONSISTENCY_FILE = "consistency.yaml"
+#: Held-out validation metrics (YAML, the dict of :func:`validation_metrics`).
+VALIDATION_FILE = "validation.yaml"
+MAX_COMPONENTS = 6
+
+
+def residual_rows(problem, values: dict, stats: dict) -> dict:
+    """Per observation label: ``whitened`` (n, m) components r_k / std_k, plus ``t``, ``line``,
+    ``item``, ``sample``, ``weight``, ``outlier``, ``z`` in ``stats``' canonical order (``stats``
+    from :func:`factorcal.solve.residual_statistics` at the same ``values``)."""
+    import numpy as np
+
+    from .engine import ROW_DIM
+
+    r, std = problem.residual_std(values)
+    zc = r / std
+    parts: dict = {}
+    for grp in problem.groups:
+        m = ROW_DIM[grp.kind]
+        sl = slice(grp.offset, grp.offset + grp.size)
+        if grp.kind == "loop":
+            label, item = grp.label, np.zeros(grp.n, dtype=int)
+        else:
+            names = [f"{o.sensor}/{o.target}" for o in problem.ds.observations]
+            label = names[grp.obs.index]
+            if names.count(label) > 1:
+                label = f"{label}#{grp.obs.index}"
+            sub = grp.obs.wire if grp.obs.wire is not None else grp.obs.corner
+            item = np.zeros(grp.n, dtype=int) if sub is None else sub[grp.rows]
+        p = parts.setdefault(label, {"z": [], "t": [], "item": []})
+        p["z"].append(zc[sl].reshape(grp.n, m))
+        p["t"].append(grp.t)
+        p["item"].append(item)
+    out = {}
+    for label, p in parts.items():
+        comp, t, item = (np.concatenate(p[k]) for k in ("z", "t", "item"))
+        order = np.lexsort((item, t))  # as residual_statistics orders them
+        s = stats[label]
+        comp, item = comp[order], item[order]
+        _, sample = np.unique(s["t"], return_inverse=True)
+        out[label] = {"kind": s["kind"], "source": s["source"], "whitened": comp,
+                      "t": s["t"], "line": s["line"], "item": item,
+                      "sample": np.asarray(sample).reshape(-1), "weight": s["w"],
+                      "outlier": s["outlier"], "z": s["z"], "bound": s["bound"]}
+    return out
+
+
+def consistency(problem, stats: dict) -> dict:
+    """chi^2 of each observation's inlier rows against its stated noise (the test behind the
+    solve's consistency warnings, factorcal.solve.consistency_warnings), with its band and
+    p-value."""
+    from scipy.stats import chi2
+
+    from .solve import CONSISTENCY_PROBABILITY
+
+    shrink = max(1.0 - problem.n_params / problem.n_residuals, 1e-3)  # what the fit absorbs
+    tail = (1 - CONSISTENCY_PROBABILITY) / 2
+    out = {}
+    for label, s in stats.items():
+        dof = s["dims_inliers"] * shrink
+        c2 = float(s["chi2_inliers"])
+        if dof < 1:
+            out[label] = {"chi2": c2, "dof": float(dof), "verdict": "too few rows to judge"}
+            continue
+        lo, hi = chi2.ppf(tail, dof) / dof, chi2.ppf(1 - tail, dof) / dof
+        q = c2 / dof
+        verdict = ("consistent" if lo <= q <= hi else
+                   "noise underestimated (residuals larger than stated)" if q > hi else
+                   "noise overestimated (residuals smaller than stated)")
+        out[label] = {"chi2": c2, "dof": float(dof), "chi2_per_dof": q,
+                      "band": [float(lo), float(hi)], "probability": CONSISTENCY_PROBABILITY,
+                      "p_value": float(chi2.sf(c2, dof)), "verdict": verdict}
+    return out
+
+
+def write_diagnostics(solution, out_dir) -> list:
+    """Write ``residuals.csv`` and ``consistency.yaml`` of a solution into ``out_dir``."""
+    import csv
+    import io
+    from pathlib import Path
+
+    import yaml
+
+    from .files import write_atomic
+
+    out_dir = Path(out_dir)
+    rows = residual_rows(solution.problem, solution.values, solution.residuals)
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["observation", "kind", "file", "line", "t", "sample", "item", "weight",
+                "outlier", "z"] + [f"z{k + 1}" for k in range(MAX_COMPONENTS)])
+    for label, e in rows.items():
+        for k in range(len(e["t"])):
+            comp = [f"{x:.6g}" for x in e["whitened"][k]]
+            w.writerow([label, e["kind"], e["source"], int(e["line"][k]), repr(float(e["t"][k])),
+                        int(e["sample"][k]), int(e["item"][k]), f"{float(e['weight'][k]):.6g}",
+                        int(bool(e["outlier"][k])), f"{float(e['z'][k]):.6g}"]
+                       + comp + [""] * (MAX_COMPONENTS - len(comp)))
+    write_atomic(out_dir / RESIDUALS_FILE, buf.getvalue())
+    doc = consistency(solution.problem, solution.residuals)
+    write_atomic(out_dir / CONSISTENCY_FILE, yaml.safe_dump(doc, sort_keys=False))
+    return [out_dir / RESIDUALS_FILE, out_dir / CONSISTENCY_FILE]
+
+
+def read_residual_rows(path) -> dict:
+    """``residuals.csv`` back as {label: {kind, file, line, t, sample, item, weight, outlier,
+    z, whitened (n, m)}} (numpy arrays)."""
+    import csv
+
+    import numpy as np
+
+    by: dict = {}
+    with open(path, newline="") as fh:
+        for row in csv.DictReader(fh):
+            by.setdefault(row["observation"], []).append(row)
+    out = {}
+    for label, rs in by.items():
+        m = sum(1 for k in range(MAX_COMPONENTS) if rs[0][f"z{k + 1}"] != "")
+        out[label] = {
+            "kind": rs[0]["kind"], "file": rs[0]["file"],
+            "line": np.array([int(r["line"]) for r in rs]),
+            "t": np.array([float(r["t"]) for r in rs]),
+            "sample": np.array([int(r["sample"]) for r in rs]),
+            "item": np.array([int(r["item"]) for r in rs]),
+            "weight": np.array([float(r["weight"]) for r in rs]),
+            "outlier": np.array([r["outlier"] == "1" for r in rs]),
+            "z": np.array([float(r["z"]) for r in rs]),
+            "whitened": np.array([[float(r[f"z{k + 1}"]) for k in range(m)] for r in rs]),
+        }
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# held-out validation
+# ---------------------------------------------------------------------------------------------
+
+
+def fixed_at_result(dataset, doc: dict):
+    """The held-out dataset (loaded) with every unknown that the result estimates set to the
+    result's value: unknown edges by their name ``T_parent_child``, pixel spacings, intrinsics
+    and point positions by sensor / target name. Returns (dataset, names fixed, names left
+    unknown). Lengths are converted from the result's unit to SI."""
+    import numpy as np
+
+    from .dataset import UNIT_SCALE
+
+    scale = UNIT_SCALE[doc.get("length_unit", "mm")]
+    fixed, free = [], []
+    transforms = doc.get("transforms") or {}
+    for e in dataset.edges:
+        if e.kind != "unknown":
+            continue
+        if e.name in transforms:
+            M = np.asarray(transforms[e.name]["matrix"], dtype=float)
+            U, _, Vt = np.linalg.svd(M[:3, :3])  # the file's 12 digits back onto SO(3)
+            e.kind, e.R, e.p = "known", U @ Vt, M[:3, 3] * scale
+            fixed.append(e.name)
+        else:
+            free.append(e.name)
+    for name, s in dataset.sensors.items():
+        if s.kind == "ultrasound" and s.pixel_spacing is None:
+            entry = (doc.get("pixel_spacing") or {}).get(name)
+            if entry is not None:
+                s.pixel_spacing = np.asarray(entry["value"], dtype=float) * scale
+                fixed.append(f"pixel_spacing/{name}")
+            else:
+                free.append(f"pixel_spacing/{name}")
+        if s.kind == "camera" and s.intrinsics is None:
+            entry = (doc.get("intrinsics") or {}).get(name)
+            if entry is not None:
+                d = list(entry.get("dist") or [])
+                s.intrinsics = np.array([entry[k] for k in ("fx", "fy", "cx", "cy")]
+                                        + d + [0.0] * (5 - len(d)), dtype=float)
+                fixed.append(f"intrinsics/{name}")
+            else:
+                free.append(f"intrinsics/{name}")
+    for name, g in dataset.targets.items():
+        if g.kind == "point" and g.position is None:
+            entry = (doc.get("points") or {}).get(name)
+            if entry is not None:
+                g.position = np.asarray(entry["value"], dtype=float) * scale
+                fixed.append(f"points/{name}")
+            else:
+                free.append(f"points/{name}")
+    return dataset, fixed, free
+
+
+def held_out_residuals(result, dataset) -> dict:
+    """Held-out residuals: the engine evaluated on ``dataset`` (another recording of the same
+    cell) at the result's estimates, which are held fixed. What the result does not estimate
+    (per-sample poses such as a hand-held board's, or an unknown the result lacks) is fitted
+    on the held-out data first, with no robust kernel. Returns the validation dict
+    ``{"dataset", "source", "fixed", "refitted", "metrics"}`` with, per observation label,
+    ``held-out whitened RMS <label>`` (expected 1 for a correct calibration and noise model;
+    per_sample: each row's whitened norm / sqrt(dim)) and ``held-out RMS <label>`` in the
+    observation's own unit."""
+    from pathlib import Path
+
+    import gtsam
+    import numpy as np
+    import yaml
+
+    from .dataset import load_dataset
+    from .engine import Problem, make_factor, read_values, write_values
+    from .initialize import initial_values
+    from .solve import _levenberg_marquardt, residual_statistics
+
+    path = Path(result)
+    doc = yaml.safe_load((path / "result.yaml" if path.is_dir() else path).read_text())
+    ds, fixed, free = fixed_at_result(load_dataset(dataset), doc)
+    unit = doc.get("length_unit", "mm")
+    problem = Problem(ds)
+    values: dict = {}
+    if problem.variables:
+        graph = gtsam.NonlinearFactorGraph()
+        graph.add(make_factor(problem))
+        gv, _ = _levenberg_marquardt(graph, write_values(problem, initial_values(problem)))
+        values = read_values(problem, gv)
+    stats, _ = residual_statistics(problem, values)
+    metrics: dict = {}
+    for label, s in stats.items():
+        metrics[f"held-out whitened RMS {label}"] = {
+            "value": float(s["rms_whitened"]), "unit": "1 expected",
+            "per_sample": [float(x) for x in s["z"] / np.sqrt(s["m"])]}
+        if "rms_px" in s:
+            metrics[f"held-out RMS {label}"] = {"value": float(s["rms_px"]), "unit": "px"}
+        elif "rms_length" in s:
+            metrics[f"held-out RMS {label}"] = {"value": float(s["rms_length"]) / _scale(unit),
+                                                "unit": unit}
+        metrics[f"held-out outliers {label}"] = {"value": float(np.sum(s["outlier"])),
+                                                 "unit": f"of {s['count']} rows"}
+    refitted = sorted({v.name.split("@")[0] for v in problem.variables.values()})
+    return {"dataset": str(dataset), "source": "held-out residuals (factorcal.report)",
+            "fixed": fixed, "refitted": refitted, "metrics": metrics}
+
+
+def _scale(unit: str) -> float:
+    from .dataset import UNIT_SCALE
+
+    return UNIT_SCALE[unit]
+
+
+def validation_metrics(result, dataset) -> dict:
+    """Validation of ``result`` (result.yaml or its folder) on the held-out ``dataset``:
+    ``factorcal.validate.validate(result, dataset)``'s metrics when that module exists, and
+    always the held-out residuals of :func:`held_out_residuals`. The dict the report renders:
+    ``{"metrics": {name: {"value": float, "unit": str, "per_sample": [float] (optional)}},
+    "dataset": str, "source": str, ...}``."""
+    held = held_out_residuals(result, dataset)
+    try:
+        from .validate import validate
+    except ModuleNotFoundError as err:
+        if err.name not in ("factorcal.validate",):
+            raise
+        return held
+    out = dict(validate(result, dataset))
+    out["metrics"] = {**dict(out.get("metrics") or {}), **held["metrics"]}
+    out.setdefault("dataset", held["dataset"])
+    out["source"] = "factorcal.validate and held-out residuals"
+    return out
+
+
+def write_validation(validation: dict, out_dir):
+    """``validation.yaml`` in ``out_dir`` (the report shows it again on a later run)."""
+    from pathlib import Path
+
+    import yaml
+
+    from .files import write_atomic
+
+    path = Path(out_dir) / VALIDATION_FILE
+    write_atomic(path, yaml.safe_dump(_plain(validation), sort_keys=False))
+    return path
+
+
+def _plain(x):
+    """numpy scalars and arrays as plain Python for YAML."""
+    import numpy as np
+
+    if isinstance(x, dict):
+        return {str(k): _plain(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple, np.ndarray)):
+        return [_plain(v) for v in x]
+    if isinstance(x, np.generic):
+        return x.item()
+    return x

@@ -286,9 +286,151 @@ def fig_outliers(outliers: list) -> bytes:
     return _png(fig)
 
 
+#: Whitened residuals beyond this are counted, not drawn, in the histograms.
+HIST_RANGE = 5.0
+
+
+def fig_whitened_histogram(label: str, kind: str, whitened, outlier) -> bytes:
+    """Histogram of every whitened residual component r_k / std_k of one observation (inlier
+    rows; outlier rows counted in the legend) with the N(0, 1) density a correct noise model
+    gives."""
+    from scipy.stats import norm
+
+    plt = _plt()
+    comp = np.asarray(whitened, dtype=float)
+    keep = ~np.asarray(outlier, dtype=bool)
+    x = comp[keep].ravel()
+    x = x[np.isfinite(x)]
+    inside = x[np.abs(x) <= HIST_RANGE]
+    fig, ax = plt.subplots(figsize=(4.6, 3.2))
+    bins = np.linspace(-HIST_RANGE, HIST_RANGE, 51)
+    ax.hist(inside, bins=bins, density=False, weights=np.full(inside.size, 1.0 / max(x.size, 1)
+                                                              / (bins[1] - bins[0])),
+            color="tab:blue", alpha=0.7, label=f"{x.size} components")
+    g = np.linspace(-HIST_RANGE, HIST_RANGE, 400)
+    ax.plot(g, norm.pdf(g), "k-", lw=1.2, label="N(0, 1)")
+    extra = [f"sd {np.std(x):.3f}" if x.size else "no rows"]
+    if x.size - inside.size:
+        extra.append(f"{x.size - inside.size} beyond +-{HIST_RANGE:g}")
+    if int(np.sum(~keep)):
+        extra.append(f"{int(np.sum(~keep))} outlier rows left out")
+    ax.plot([], [], " ", label=", ".join(extra))
+    ax.set_xlabel("whitened residual r / sigma")
+    ax.set_ylabel("density")
+    ax.set_title(f"{label} ({kind}): whitened residuals", fontsize=9)
+    ax.legend(fontsize=7)
+    return _png(fig)
+
+
+def sample_rms(t, z, dim: int, keep=None):
+    """Per distinct time of the kept rows: (t, whitened RMS sqrt(mean z^2 / dim) over them)."""
+    t = np.asarray(t, dtype=float)
+    z = np.asarray(z, dtype=float)
+    if keep is not None:
+        t, z = t[np.asarray(keep, dtype=bool)], z[np.asarray(keep, dtype=bool)]
+    ut, inv = np.unique(t, return_inverse=True)
+    inv = np.asarray(inv).reshape(-1)
+    ss = np.bincount(inv, weights=z ** 2, minlength=len(ut))
+    n = np.bincount(inv, minlength=len(ut))
+    return ut, np.sqrt(ss / np.maximum(n, 1) / max(dim, 1))
+
+
+def fig_residual_time(label: str, kind: str, t, z, dim: int, outlier) -> bytes:
+    """Whitened RMS of each sample (the inlier rows at one time) against its timestamp, and
+    every outlier row (its whitened norm / sqrt(dim)) as a red cross at its time."""
+    plt = _plt()
+    out = np.asarray(outlier, dtype=bool)
+    ut, rms = sample_rms(t, z, dim, ~out)
+    fig, ax = plt.subplots(figsize=(6.4, 3.0))
+    ax.plot(ut, rms, ".-", color="tab:blue", ms=3, lw=0.5, label=f"{len(ut)} samples (inliers)")
+    zo = np.asarray(z, dtype=float)[out] / np.sqrt(max(dim, 1))
+    if out.any():
+        ax.plot(np.asarray(t, dtype=float)[out], zo, "x", color="tab:red", ms=5,
+                label=f"outlier rows ({int(out.sum())})")
+    ax.axhline(1.0, color="k", ls="--", lw=0.8, label="expected 1")
+    both = np.concatenate([rms, zo])
+    if both.size and np.nanmax(both) > 30 * max(np.nanmin(both[both > 0]) if (both > 0).any()
+                                                 else 1.0, 1e-12):
+        ax.set_yscale("log")
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("whitened RMS")
+    ax.set_title(f"{label} ({kind}): per sample over time", fontsize=9)
+    ax.legend(fontsize=7)
+    return _png(fig)
+
+
+def fig_metric(name: str, unit: str, value: float, per_sample) -> bytes:
+    """Histogram of a validation metric's per-sample values, its value marked."""
+    plt = _plt()
+    x = np.asarray(per_sample, dtype=float)
+    x = x[np.isfinite(x)]
+    fig, ax = plt.subplots(figsize=(4.6, 3.0))
+    if x.size:
+        hi = np.quantile(x, 0.99) if x.size > 20 else x.max()
+        ax.hist(np.clip(x, None, hi), bins=min(40, max(5, x.size // 5)), color="tab:green",
+                alpha=0.75, label=f"{x.size} samples")
+    ax.axvline(float(value), color="k", ls="--", lw=1.0, label=f"value {float(value):.4g}")
+    ax.set_xlabel(f"{name} ({unit})" if unit else name)
+    ax.set_ylabel("count")
+    ax.set_title(f"held-out: {name}", fontsize=9)
+    ax.legend(fontsize=7)
+    return _png(fig)
+
+
+def validation_tables(validation: dict) -> tuple[list[str], list[str], list[tuple[str, str, bytes]]]:
+    """HTML lines, Markdown lines and figures (file name, caption, png) of a validation dict
+    ``{"metrics": {name: {"value": float, "unit": str, "per_sample": [float] (optional)}},
+    "dataset": str (optional), "source": str (optional), ...}``: one table of every metric
+    and a histogram of each metric that has per-sample values."""
+    metrics = validation.get("metrics") or {}
+    h = [f"<p>Held-out dataset: <code>{_esc(validation.get('dataset', '?'))}</code>"
+         f" <span class='muted'>({_esc(validation.get('source', ''))})</span></p>"]
+    m = [f"Held-out dataset: `{validation.get('dataset', '?')}` ({validation.get('source', '')})\n"]
+    if validation.get("refitted"):
+        note = ("fitted on the held-out data (not in the result): "
+                + ", ".join(validation["refitted"]))
+        h.append(f"<p class='muted'>{_esc(note)}</p>")
+        m.append(note + "\n")
+    h.append("<table id='validation'><tr><th class='l'>metric</th><th>value</th>"
+             "<th class='l'>unit</th><th>samples</th><th>median</th><th>95 %</th></tr>")
+    m.append("| metric | value | unit | samples | median | 95 % |\n|---|---|---|---|---|---|")
+    figs = []
+    for name, e in metrics.items():
+        per = np.asarray(e.get("per_sample") or [], dtype=float)
+        med = f"{np.median(per):.4g}" if per.size else "-"
+        p95 = f"{np.quantile(per, 0.95):.4g}" if per.size else "-"
+        val = float(e.get("value", np.nan))
+        cells = [name, f"{val:.4g}", e.get("unit", ""), per.size or "-", med, p95]
+        h.append(f"<tr data-metric='{_esc(name)}'><td class='l'>{_esc(name)}</td>"
+                 f"<td data-value='{val!r}'>{_esc(cells[1])}</td><td class='l'>"
+                 f"{_esc(cells[2])}</td>" + "".join(f"<td>{_esc(c)}</td>" for c in cells[3:])
+                 + "</tr>")
+        m.append("| " + " | ".join(str(c) for c in cells) + " |")
+        if per.size:
+            figs.append((f"report_validation_{_slug(name)}.png", f"held-out: {name}",
+                         fig_metric(name, e.get("unit", ""), val, per)))
+    h.append("</table>")
+    m.append("")
+    return h, m, figs
+
+
 # ---------------------------------------------------------------------------------------------
 # writing
 # ---------------------------------------------------------------------------------------------
+
+def _sample_of(per_row: dict, outlier: dict) -> tuple[str, str]:
+    """(sample, item) of an outlier row, looked up in residuals.csv by observation, t and line;
+    '-' when the file is not there."""
+    e = per_row.get(outlier.get("observation"))
+    if e is None:
+        return "-", "-"
+    hit = np.flatnonzero((np.abs(e["t"] - float(outlier.get("t", np.nan))) < 1e-6)
+                         & (e["line"] == int(outlier.get("line", 0))))
+    if not hit.size:
+        return "-", "-"
+    k = int(hit[0])
+    return str(int(e["sample"][k])), str(int(e["item"][k]))
+
 
 _CSS = """
 body{font-family:system-ui,-apple-system,Segoe UI,Helvetica,Arial,sans-serif;margin:12px 18px;
@@ -309,8 +451,16 @@ max-height:140px;overflow:auto}
 """
 
 
-def write_report(result_dir) -> tuple[Path, Path]:
-    """Write ``report.html`` and ``report.md`` of ``result_dir/result.yaml``; return the paths."""
+def write_report(result_dir, validation: dict | None = None) -> tuple[Path, Path]:
+    """Write ``report.html`` and ``report.md`` of ``result_dir/result.yaml``; return the paths.
+
+    Read too when present beside it: ``residuals.csv`` and ``consistency.yaml`` (written by
+    :func:`factorcal.report.write_diagnostics`: histograms of the whitened residuals, the
+    per-sample plot over time, the chi^2 table, the outliers' sample numbers) and
+    ``validation.yaml`` (held-out validation, used when ``validation`` is not given; its
+    format is :func:`validation_tables`')."""
+    from .report import CONSISTENCY_FILE, RESIDUALS_FILE, VALIDATION_FILE, read_residual_rows
+
     result_dir = Path(result_dir)
     doc = yaml.safe_load((result_dir / "result.yaml").read_text())
     if not isinstance(doc, dict):
@@ -323,6 +473,12 @@ def write_report(result_dir) -> tuple[Path, Path]:
     warnings = doc.get("warnings") or []
     fit = doc.get("fit") or {}
     rows = unknown_rows(doc)
+    per_row = (read_residual_rows(result_dir / RESIDUALS_FILE)
+               if (result_dir / RESIDUALS_FILE).is_file() else {})
+    chi2_groups = (yaml.safe_load((result_dir / CONSISTENCY_FILE).read_text()) or {}
+                   if (result_dir / CONSISTENCY_FILE).is_file() else {})
+    if validation is None and (result_dir / VALIDATION_FILE).is_file():
+        validation = yaml.safe_load((result_dir / VALIDATION_FILE).read_text())
 
     figures: list[tuple[str, str, bytes]] = []  # (file name, caption, png)
 
@@ -511,18 +667,62 @@ def write_report(result_dir) -> tuple[Path, Path]:
         add_fig("report_whitened_rms.png", "whitened RMS per observation (1 expected)",
                 fig_whitened(residuals))
 
+    # --- chi^2 consistency per observation ----------------------------------------------------
+    if chi2_groups:
+        h.append("<h3>&chi;&sup2; consistency per observation</h3>"
+                 "<table id='consistency'><tr><th class='l'>observation</th><th>&chi;&sup2;"
+                 "</th><th>dof</th><th>&chi;&sup2;/dof</th><th>band of a correct model</th>"
+                 "<th>p-value</th><th class='l'>verdict</th></tr>")
+        m.append("### chi2 consistency per observation\n")
+        m.append("| observation | chi2 | dof | chi2/dof | band | p-value | verdict |\n"
+                 "|---|---|---|---|---|---|---|")
+        for name, c in chi2_groups.items():
+            q = c.get("chi2_per_dof")
+            band = (f"{c['band'][0]:.3f}-{c['band'][1]:.3f} ({100 * c['probability']:g} %)"
+                    if "band" in c else "-")
+            cells = [name, f"{c['chi2']:.5g}", f"{c['dof']:.5g}",
+                     "-" if q is None else f"{q:.4f}", band,
+                     f"{c['p_value']:.3g}" if "p_value" in c else "-", c.get("verdict", "")]
+            h.append(f"<tr data-observation='{_esc(name)}' data-chi2dof='{q!r}'>" + "".join(
+                f"<td{' class=l' if i in (0, 6) else ''}>{_esc(x)}</td>"
+                for i, x in enumerate(cells)) + "</tr>")
+            m.append("| " + " | ".join(cells) + " |")
+        h.append("</table><p class='muted'>&chi;&sup2; of each observation's inlier rows, each "
+                 "time's rows whitened together (they share the stream samples); dof are the "
+                 "inlier residuals less the share the fit absorbs.</p>")
+        m.append("")
+
+    # --- whitened residual histograms and per-sample plots -------------------------------------
+    if per_row:
+        h.append("<h3>Whitened residuals: histograms and over time</h3>")
+        m.append("### Whitened residuals: histograms and over time\n")
+        for name, e in per_row.items():
+            add_fig(f"report_hist_{_slug(name)}.png",
+                    f"{name}: whitened residuals against N(0, 1)",
+                    fig_whitened_histogram(name, e["kind"], e["whitened"], e["outlier"]))
+            add_fig(f"report_time_{_slug(name)}.png",
+                    f"{name}: whitened RMS per sample over time (outliers in red)",
+                    fig_residual_time(name, e["kind"], e["t"], e["z"], e["whitened"].shape[1],
+                                      e["outlier"]))
+    elif residuals:
+        h.append(f"<p class='muted'>No {RESIDUALS_FILE} beside result.yaml: no per-row "
+                 "histograms (factorcal calibrate writes it).</p>")
+
     # --- outliers ---------------------------------------------------------------------------
     h.append(f"<h2>Outliers ({len(outliers)})</h2>")
     m.append(f"## Outliers ({len(outliers)})\n")
     if outliers:
         add_fig("report_outliers.png", "outlier z over time", fig_outliers(outliers))
         h.append("<div class='scroll'><table id='outliers'><tr><th class='l'>observation</th>"
-                 "<th class='l'>file</th><th>line</th><th>t (s)</th><th>z</th><th>weight</th>"
-                 "</tr>")
-        m.append("| observation | file | line | t (s) | z | weight |\n|---|---|---|---|---|---|")
+                 "<th class='l'>file</th><th>line</th><th>t (s)</th><th>sample</th>"
+                 "<th>item</th><th>z</th><th>weight</th></tr>")
+        m.append("| observation | file | line | t (s) | sample | item | z | weight |\n"
+                 "|---|---|---|---|---|---|---|---|")
         for o in outliers:
+            sample, item = _sample_of(per_row, o)
             cells = [o.get("observation", ""), o.get("file", ""), o.get("line", "-"),
-                     f"{float(o.get('t', np.nan)):.6g}", f"{float(o.get('z', np.nan)):.4g}",
+                     f"{float(o.get('t', np.nan)):.6g}", sample, item,
+                     f"{float(o.get('z', np.nan)):.4g}",
                      f"{float(o.get('weight', np.nan)):.3g}"]
             h.append("<tr>" + "".join(f"<td{' class=l' if i < 2 else ''}>{_esc(c)}</td>"
                                       for i, c in enumerate(cells)) + "</tr>")
@@ -532,6 +732,16 @@ def write_report(result_dir) -> tuple[Path, Path]:
     else:
         h.append("<p>None.</p>")
         m.append("None.\n")
+
+    # --- held-out validation ---------------------------------------------------------------
+    if validation:
+        h.append("<h2 id='validation-section'>Held-out validation</h2>")
+        m.append("## Held-out validation\n")
+        vh, vm, vfigs = validation_tables(validation)
+        h.extend(vh)
+        m.extend(vm)
+        for fname, caption, png in vfigs:
+            add_fig(fname, caption, png)
 
     h.append("</body></html>")
 
