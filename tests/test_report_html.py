@@ -8,6 +8,7 @@ import math
 import re
 import os
 import subprocess
+import sys
 from html.parser import HTMLParser
 
 import cv2
@@ -21,6 +22,11 @@ from factorcal.report_html import (
     DEFAULT_IMAGE_SIZE, Z95, annotated_points, correlation, fmt_std, pixel_error_sigma,
     pixel_point_covariance, probe_calibrations, write_report,
 )
+from factorcal.report import (
+    RESIDUALS_FILE, VALIDATION_FILE, held_out_residuals, read_residual_rows, validation_metrics,
+    write_diagnostics,
+)
+from factorcal.report_html import sample_rms, validation_tables
 from factorcal.result import write_result
 from factorcal.solve import calibrate
 
@@ -123,12 +129,15 @@ def reports(tmp_path_factory):
         base = tmp_path_factory.mktemp(name)
         d = simulate(rig, base / "data", seed=0, outliers=frac)
         res = base / "out"
-        write_result(calibrate(d), res)
+        sol = calibrate(d)
+        write_result(sol, res)
+        write_diagnostics(sol, res)
         html_path, md_path = write_report(res)
         page = _Page()
         page.feed(html_path.read_text())
         doc = yaml.safe_load((res / "result.yaml").read_text())
-        out[name] = {"dir": res, "html": html_path, "md": md_path, "page": page, "doc": doc}
+        out[name] = {"dir": res, "html": html_path, "md": md_path, "page": page, "doc": doc,
+                     "data": d, "solution": sol}
     return out
 
 
@@ -142,9 +151,10 @@ def test_paths_and_no_temporary_files(reports):
 def test_every_image_is_an_embedded_png_and_nothing_is_external(reports):
     for name, r in reports.items():
         page = r["page"]
-        # one correlation map per transform, the whitened-RMS bars, a pixel map per probe
+        # one correlation map per transform, the whitened-RMS bars, a pixel map per probe, a
+        # histogram and a plot over time per observation
         n_expected = len(r["doc"]["transforms"]) + 1 + len(probe_calibrations(r["doc"])) \
-            + (1 if r["doc"]["outliers"] else 0)
+            + (1 if r["doc"]["outliers"] else 0) + 2 * len(r["doc"]["residuals"])
         assert len(page.imgs) == n_expected, name
         for src in page.imgs:
             prefix = "data:image/png;base64,"
@@ -350,3 +360,261 @@ def test_renders_headless(reports, tmp_path):
     img = cv2.imread(str(shot), cv2.IMREAD_GRAYSCALE)
     assert img is not None and img.shape[:2] == (900, 1280)
     assert img.std() > 5
+
+
+# ---------------------------------------------------------------------------------------------
+# residual diagnostics: residuals.csv, histograms, per-sample plot, chi2, outliers by sample
+# ---------------------------------------------------------------------------------------------
+
+
+def test_residuals_csv_is_the_results_statistics(reports):
+    """Each row's z is the norm of its whitened components, and the whitened RMS per
+    observation that result.yaml reports comes back from them."""
+    for name, r in reports.items():
+        rows = read_residual_rows(r["dir"] / RESIDUALS_FILE)
+        assert set(rows) == set(r["doc"]["residuals"]), name
+        for label, e in rows.items():
+            res = r["doc"]["residuals"][label]
+            m = e["whitened"].shape[1]
+            assert len(e["t"]) == res["count"]
+            assert np.allclose(np.linalg.norm(e["whitened"], axis=1), e["z"], rtol=1e-5)
+            assert math.isclose(math.sqrt(np.mean(e["z"] ** 2) / m), res["rms_whitened"],
+                                rel_tol=1e-5)
+            assert int(e["outlier"].sum()) == res["outliers"]
+            # sample k is the k-th distinct time of the observation
+            ut = np.unique(e["t"])
+            assert np.array_equal(ut[e["sample"]], e["t"])
+
+
+def test_whitened_components_are_standard_normal_on_a_correct_model(reports):
+    """What the histogram shows against N(0, 1): on a simulated cell with the stated noise the
+    inlier components have mean ~0 and sd ~1 (the fit absorbs n_params of n_residuals)."""
+    rows = read_residual_rows(reports["robotic_us"]["dir"] / RESIDUALS_FILE)
+    for label, e in rows.items():
+        x = e["whitened"][~e["outlier"]].ravel()
+        assert abs(x.mean()) < 5 / math.sqrt(x.size), label
+        assert 0.9 < x.std() < 1.1, (label, x.std())
+
+
+def test_per_sample_rms_is_the_rows_at_each_time():
+    rng = np.random.default_rng(0)
+    t = np.repeat(np.arange(5.0), 3)
+    z = rng.uniform(0, 3, t.size)
+    ut, rms = sample_rms(t, z, 2)
+    for k, tk in enumerate(ut):
+        assert math.isclose(rms[k], math.sqrt(np.mean(z[t == tk] ** 2) / 2))
+    keep = np.ones(t.size, bool)
+    keep[4] = False
+    _, rms_kept = sample_rms(t, z, 2, keep)
+    assert math.isclose(rms_kept[1], math.sqrt(np.mean(z[[3, 5]] ** 2) / 2))
+
+
+def _consistency_rows(html: str) -> dict:
+    table = html.split("<table id='consistency'>", 1)[1].split("</table>", 1)[0]
+    return {m.group(1): (float(m.group(2)), m.group(3)) for m in re.finditer(
+        r"<tr data-observation='([^']+)' data-chi2dof='([^']+)'>.*?<td class=l>([^<]*)</td></tr>",
+        table)}
+
+
+def test_chi2_table_flags_an_understated_noise(reports, tmp_path):
+    """The chi2 row of a correct model says consistent; the same data declared with half its
+    pixel noise shows chi2/dof well above 1 (up to 4) and says the noise is underestimated, as the solve's own
+    warning does."""
+    ok = _consistency_rows(reports["robotic_us"]["html"].read_text())
+    assert ok and all(v == "consistent" for _, v in ok.values()), ok
+    for q, _ in ok.values():
+        assert 0.85 < q < 1.15
+    d = simulate("zphantom_tracked", tmp_path / "d", seed=0)
+    doc = yaml.safe_load((d / "dataset.yaml").read_text())
+    doc["observations"][0]["sigma_px"] /= 2.0
+    (d / "dataset.yaml").write_text(yaml.safe_dump(doc, sort_keys=False))
+    sol = calibrate(d)
+    write_result(sol, tmp_path / "out")
+    write_diagnostics(sol, tmp_path / "out")
+    html, _ = write_report(tmp_path / "out")
+    bad = _consistency_rows(html.read_text())
+    q, verdict = bad["us/zph"]
+    # below 4: only the pixel share of each residual's variance was quartered, the tracker's
+    # stays
+    assert 2.0 < q < 4.0 and verdict.startswith("noise underestimated")
+    assert any("underestimated" in w and "us/zph" in w for w in sol.warnings)
+
+
+def test_outliers_are_listed_by_sample_and_timestamp(reports):
+    """The planted outliers (truth.yaml: file lines) are in the table with their time and the
+    sample number that time has in the observation."""
+    r = reports["outliers"]
+    truth = yaml.safe_load((r["data"] / "truth.yaml").read_text())["outliers"]
+    [(file, lines)] = truth.items()
+    csv_lines = (r["data"] / file).read_text().splitlines()
+    times = np.unique([float(x.split(",")[0]) for x in csv_lines[1:]])
+    md = r["md"].read_text()
+    listed = {int(o["line"]): o for o in r["doc"]["outliers"] if o["file"] == file}
+    planted = [ln for ln in lines if ln in listed]
+    assert len(planted) > 0.9 * len(lines)
+    for ln in planted:
+        t = float(csv_lines[ln - 1].split(",")[0])
+        wire = int(csv_lines[ln - 1].split(",")[3])
+        sample = int(np.flatnonzero(times == t)[0])
+        o = listed[ln]
+        assert f"| {o['observation']} | {file} | {ln} | {t:.6g} | {sample} | {wire} |" in md
+
+
+# ---------------------------------------------------------------------------------------------
+# held-out validation
+# ---------------------------------------------------------------------------------------------
+
+
+def _zphantom_same_probe(out, seed: int, truth_seed: int = 0, n: int = 120):
+    """A Z-phantom recording of one probe (its calibration drawn from truth_seed) with its own
+    phantom placement, sweep noise and pixel noise (from seed): another session of the same
+    rig, for held-out validation."""
+    from factorcal.datasets import rigs
+
+    R_mi, p_mi = rigs._probe_image_offset(np.random.default_rng(truth_seed), 120.0)
+    rng = np.random.default_rng(seed)
+    w = rigs.RigWriter("zphantom_tracked", seed, rng)
+    sweep = rigs._zphantom_sweep(rng, n, R_mi, p_mi)
+    w.stream("tracker", "probe_marker", "tracker_probe.csv", sweep["t"], sweep["R_tm"],
+             sweep["t_tm"], rigs.TRACKER_SIGMA)
+    rigs._zphantom_parts(w, sweep, R_mi, p_mi)
+    return w.write(out)
+
+
+#: Held-out whitened RMS of a calibration of the same probe: 1 within this (the calibration's
+#: own error adds a little; 1080 wire points, correlated per frame through the tracker).
+HELD_OUT_RMS_TOL = 0.1
+#: A probe calibration 0.5 mm and 0.3 deg off (tens of its sigma) shows at least this.
+PERTURBED_RMS_MIN = 2.0
+
+
+@pytest.fixture(scope="module")
+def held_out(tmp_path_factory):
+    base = tmp_path_factory.mktemp("held")
+    train = _zphantom_same_probe(base / "train", seed=10)
+    test = _zphantom_same_probe(base / "test", seed=11)
+    sol = calibrate(train)
+    write_result(sol, base / "out")
+    write_diagnostics(sol, base / "out")
+    return {"base": base, "train": train, "test": test, "out": base / "out"}
+
+
+def _perturbed(src, dst, dt_mm=0.5, drot_deg=0.3):
+    doc = yaml.safe_load((src / "result.yaml").read_text())
+    t = doc["transforms"]["T_probe_marker_image"]
+    M = np.asarray(t["matrix"], float)
+    d = gtsam.Pose3.Expmap(np.r_[np.radians([drot_deg, 0, 0]), [dt_mm, 0, 0]]).matrix()
+    t["matrix"] = (M @ d).tolist()
+    dst.mkdir(parents=True, exist_ok=True)
+    (dst / "result.yaml").write_text(yaml.safe_dump(doc, sort_keys=False))
+    return dst
+
+
+def test_held_out_rms_is_one_for_the_calibration_and_larger_when_perturbed(held_out):
+    v = held_out_residuals(held_out["out"], held_out["test"])
+    assert v["fixed"] == ["T_probe_marker_image", "pixel_spacing/us"] and v["refitted"] == []
+    rms = v["metrics"]["held-out whitened RMS us/zph"]
+    assert abs(rms["value"] - 1.0) < HELD_OUT_RMS_TOL, rms["value"]
+    assert len(rms["per_sample"]) == 120 * 9
+    # the truth of the probe gives the same: the estimate is as good as the truth here
+    truth = yaml.safe_load((held_out["test"] / "truth.yaml").read_text())
+    tdoc = yaml.safe_load((held_out["out"] / "result.yaml").read_text())
+    tdoc["transforms"]["T_probe_marker_image"]["matrix"] = \
+        truth["transforms"]["T_probe_marker_image"]["matrix"]
+    tdoc["pixel_spacing"]["us"]["value"] = truth["pixel_spacing"]["us"]
+    tdir = held_out["base"] / "truth_result"
+    tdir.mkdir()
+    (tdir / "result.yaml").write_text(yaml.safe_dump(tdoc, sort_keys=False))
+    rms_truth = held_out_residuals(tdir, held_out["test"])["metrics"][
+        "held-out whitened RMS us/zph"]["value"]
+    assert abs(rms_truth - 1.0) < HELD_OUT_RMS_TOL and abs(rms["value"] - rms_truth) < 0.05
+    bad = _perturbed(held_out["out"], held_out["base"] / "perturbed")
+    rms_bad = held_out_residuals(bad, held_out["test"])["metrics"][
+        "held-out whitened RMS us/zph"]["value"]
+    assert rms_bad > PERTURBED_RMS_MIN, rms_bad
+
+
+def test_held_out_per_sample_poses_are_refitted(tmp_path):
+    """Unknowns the result cannot carry over (a hand-held board's pose per view) are fitted on
+    the held-out views; the intrinsics stay the result's."""
+    a = simulate("camera_intrinsics", tmp_path / "a", seed=0)
+    sol = calibrate(a)
+    write_result(sol, tmp_path / "out")
+    v = held_out_residuals(tmp_path / "out", a)  # on its own data: its own fit
+    assert v["fixed"] == ["intrinsics/cam"] and v["refitted"] == ["T_camera_board"]
+    assert math.isclose(v["metrics"]["held-out whitened RMS cam/board"]["value"],
+                        sol.residuals["cam/board"]["rms_whitened"], rel_tol=1e-3)
+
+
+def test_validation_section_renders_any_metrics_dict(tmp_path):
+    """The documented interface (what factorcal.validate returns): a table row per metric, a
+    histogram per metric with per-sample values."""
+    rng = np.random.default_rng(1)
+    v = {"dataset": "held/", "source": "test",
+         "metrics": {"PRE": {"value": 1.2, "unit": "mm", "per_sample": list(rng.gamma(4, 0.3, 50))},
+                     "spread rx": {"value": 0.05, "unit": "deg"}}}
+    h, m, figs = validation_tables(v)
+    text = "\n".join(h)
+    assert "data-metric='PRE'" in text and "data-metric='spread rx'" in text
+    assert "| PRE | 1.2 | mm | 50 |" in "\n".join(m)
+    assert [f[0] for f in figs] == ["report_validation_PRE.png"]
+    assert figs[0][2][:8] == PNG_SIGNATURE
+
+
+def test_report_validate_from_the_command_line(held_out):
+    """`factorcal report RESULT --validate DATASET`: validation.yaml beside the result, a
+    table and a histogram per held-out metric in the HTML; a later plain report keeps them."""
+    out = held_out["out"]
+    proc = subprocess.run([sys.executable, "-m", "factorcal", "report", str(out), "--validate",
+                           str(held_out["test"])], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    saved = yaml.safe_load((out / VALIDATION_FILE).read_text())
+    direct = validation_metrics(out / "result.yaml", held_out["test"])
+    for name, e in direct["metrics"].items():
+        assert math.isclose(saved["metrics"][name]["value"], e["value"], rel_tol=1e-9)
+    page = _Page()
+    html = (out / "report.html").read_text()
+    page.feed(html)
+    assert "validation-section" in page.id_pos and "data-metric='held-out whitened RMS us/zph'" \
+        in html
+    n_per_sample = sum(1 for e in saved["metrics"].values() if e.get("per_sample"))
+    n_fig = len(page.imgs)
+    write_report(out)  # again, without --validate: validation.yaml is shown
+    page2 = _Page()
+    page2.feed((out / "report.html").read_text())
+    assert len(page2.imgs) == n_fig and n_per_sample >= 1
+    assert "report_validation_held-out_whitened_RMS_us_zph.png" in (out / "report.md").read_text()
+
+
+@pytest.mark.skipif(not os.path.exists(CHROMIUM), reason="no /usr/bin/chromium")
+def test_every_figure_renders_in_headless_chromium(reports, held_out, tmp_path):
+    """Every figure of a report (with outliers, residual histograms, per-sample plots) and of a
+    validation section, laid out in a grid of fixed cells on one page: Chromium decodes and
+    paints each (no cell is blank)."""
+    srcs = list(reports["outliers"]["page"].imgs)
+    h, _, figs = validation_tables(validation_metrics(held_out["out"], held_out["test"]))
+    srcs += ["data:image/png;base64," + base64.b64encode(png).decode() for _, _, png in figs]
+    cell_w, cell_h, cols = 300, 220, 4
+    n_rows = math.ceil(len(srcs) / cols)
+    cells = "".join(f"<img src='{s}' style='position:absolute;left:{(k % cols) * cell_w}px;"
+                    f"top:{(k // cols) * cell_h}px;width:{cell_w - 10}px;height:{cell_h - 10}px'>"
+                    for k, s in enumerate(srcs))
+    page = tmp_path / "grid.html"
+    page.write_text(f"<!DOCTYPE html><html><body style='margin:0;background:#808080'>{cells}"
+                    "</body></html>")
+    shot = tmp_path / "grid.png"
+    size = (cols * cell_w, n_rows * cell_h)
+    subprocess.run([CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu",
+                    "--disable-background-networking", "--disable-component-update",
+                    "--disable-sync", "--no-first-run", "--hide-scrollbars",
+                    f"--user-data-dir={tmp_path / 'ud'}", f"--screenshot={shot}",
+                    f"--window-size={size[0]},{size[1]}", page.resolve().as_uri()],
+                   capture_output=True, timeout=60)
+    img = cv2.imread(str(shot), cv2.IMREAD_GRAYSCALE)
+    assert img is not None and img.shape[:2] == (size[1], size[0])
+    for k in range(len(srcs)):
+        x0, y0 = (k % cols) * cell_w, (k // cols) * cell_h
+        cell = img[y0 + 5:y0 + cell_h - 15, x0 + 5:x0 + cell_w - 15]
+        # painted: mostly the figure's white, not the grey page behind it, and not uniform
+        assert np.mean(np.abs(cell.astype(int) - 128) < 3) < 0.2, k
+        assert cell.std() > 5, k
