@@ -177,6 +177,7 @@ def test_plus_recording_to_result_in_two_commands(tmp_path):
     before = sorted(p.name for p in (tmp_path / "rec").iterdir())
     proc = run_cli("calibrate", tmp_path / "rec", "--out", tmp_path / "out", "--quiet")
     assert proc.returncode == 0, proc.stderr
+    assert proc.stdout == "" and "frame/s" not in proc.stderr  # --quiet: no tqdm bar either
     assert sorted(p.name for p in (tmp_path / "rec").iterdir()) == before
     result = yaml.safe_load((tmp_path / "out" / "result.yaml").read_text())
     T = np.asarray(result["transforms"]["T_probe_image"]["matrix"])
@@ -186,3 +187,51 @@ def test_plus_recording_to_result_in_two_commands(tmp_path):
     centre = np.array([410.0, 308.0, 0.0, 1.0])
     # PLUS's own test tolerance on these recordings is 1.0 mm
     assert np.linalg.norm((ours - plus) @ centre) < PLUS_TOLERANCE_MM
+
+
+def test_quiet_prints_nothing_and_still_writes(tmp_path):
+    """--quiet on every command that prints: stdout empty, the output written all the same
+    (and the same as without --quiet)."""
+    ds = tmp_path / "ds"
+    loud = run_cli("simulate", "bxp", ds, "--seed", "2")
+    assert loud.returncode == 0 and "dataset:" in loud.stdout
+    proc = run_cli("simulate", "bxp", tmp_path / "ds_q", "--seed", "2", "--quiet")
+    assert proc.returncode == 0 and proc.stdout == ""
+    assert (tmp_path / "ds_q" / "robot.csv").read_bytes() == (ds / "robot.csv").read_bytes()
+
+    proc = run_cli("calibrate", ds, "--out", tmp_path / "out", "--quiet")
+    assert proc.returncode == 0 and proc.stdout == "", proc.stdout
+    assert (tmp_path / "out" / "result.yaml").is_file()
+    assert (tmp_path / "out" / "report.html").is_file()
+    loud = run_cli("calibrate", ds, "--out", tmp_path / "out_loud")
+    assert "result:" in loud.stdout and "report:" in loud.stdout
+    a = yaml.safe_load((tmp_path / "out" / "result.yaml").read_text())
+    b = yaml.safe_load((tmp_path / "out_loud" / "result.yaml").read_text())
+    assert a["transforms"] == b["transforms"]
+
+    (tmp_path / "out" / "report.html").unlink()
+    proc = run_cli("report", tmp_path / "out", "--quiet")
+    assert proc.returncode == 0 and proc.stdout == "" and (tmp_path / "out" / "report.html").is_file()
+
+    target = tmp_path / "calib.yaml"
+    proc = run_cli("export", tmp_path / "out", "--to", "easy_handeye", "--out", target, "--quiet")
+    assert proc.returncode == 0 and proc.stdout == "" and target.is_file()
+
+    proc = run_cli("demo", "--out", tmp_path / "demo", "--quiet")
+    assert proc.returncode == 0 and proc.stdout == "" and proc.stderr == ""
+    assert (tmp_path / "demo" / "result.yaml").is_file()
+
+
+def test_quiet_keeps_errors_on_stderr(tmp_path):
+    proc = run_cli("simulate", "no_such_rig", tmp_path, "--quiet")
+    assert proc.returncode == EXIT_BAD_INPUT and proc.stdout == ""
+    assert "bxp" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+
+
+@pytest.mark.skipif(not PLUS_DATA.is_dir(), reason="PLUS recordings not found under shared/data")
+def test_quiet_import_plus(tmp_path):
+    cfg = PLUS_DATA / "PlusDeviceSet_fCal_Sim_SpatialCalibration_2.0.xml"
+    seq = PLUS_DATA / "fCal_Test_Calibration_3NWires_fCal2.0.igs.mha"
+    proc = run_cli("import-plus", cfg, seq, tmp_path / "rec", "--quiet")
+    assert proc.returncode == 0 and proc.stdout == "" and proc.stderr == ""
+    assert (tmp_path / "rec" / "dataset.yaml").is_file()
