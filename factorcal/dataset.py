@@ -509,19 +509,58 @@ def _read_table(root: Path, rel: str, ref_ctx: _Ctx, ref_field: str) -> _Table:
     return _Table(rel, header, rows, lines)
 
 
+#: Pose-stream columns (DESIGN §6) and the variants pose loggers write, matched by header name
+#: without regard to case, in any order: each must be found under exactly one of its names.
+STREAM_COLUMNS = {
+    "t": ("t", "time", "timestamp"),
+    "x": ("x", "tx"), "y": ("y", "ty"), "z": ("z", "tz"),
+    "qw": ("qw", "q_w"), "qx": ("qx", "q_x"), "qy": ("qy", "q_y"), "qz": ("qz", "q_z"),
+}
+#: Stream times are seconds; larger values are milli-, micro- or nanoseconds since an epoch.
+MAX_STREAM_TIME_S = 1e11
+
+
+def _stream_columns(tab: _Table) -> dict[str, str]:
+    """The header name of each column of STREAM_COLUMNS (refused when absent or given twice)."""
+    lower = [h.lower() for h in tab.header]
+    out = {}
+    for canon, names in STREAM_COLUMNS.items():
+        hits = [tab.header[i] for i, h in enumerate(lower) if h in names]
+        if not hits:
+            also = f" (or {' or '.join(repr(n) for n in names[1:])})" if len(names) > 1 else ""
+            raise InputError(tab.file, f"line 1, column {canon}",
+                             f"a header with a column named {canon!r}{also}: a pose stream has "
+                             "t,x,y,z,qw,qx,qy,qz in any order",
+                             _Shown(f"header {','.join(tab.header)!r}"))
+        if len(hits) > 1:
+            raise InputError(tab.file, f"line 1, column {hits[1]}",
+                             f"a single column for {canon} (named one of {', '.join(names)})",
+                             _Shown(f"columns {', '.join(hits)}"))
+        out[canon] = hits[0]
+    return out
+
+
 def _load_stream(root: Path, ctx: _Ctx, rel: str, ref_field: str, sig_rot: float, sig_tr: float) -> Stream:
     tab = _read_table(root, rel, ctx, ref_field)
-    cols = {c: tab.floats(c) for c in ("t", "x", "y", "z", "qw", "qx", "qy", "qz")}
+    names = _stream_columns(tab)
+    cols = {c: tab.floats(name) for c, name in names.items()}
     q = np.stack([cols["qw"], cols["qx"], cols["qy"], cols["qz"]], axis=1)
     norm = np.linalg.norm(q, axis=1)
     bad = np.abs(norm - 1.0) > QUAT_NORM_TOL
     if bad.any():
         k = int(np.argmax(bad))
-        raise InputError(rel, f"line {tab.lines[k]}, columns qw,qx,qy,qz",
+        raise InputError(rel, f"line {tab.lines[k]}, columns "
+                         + ",".join(names[c] for c in ("qw", "qx", "qy", "qz")),
                          f"a unit quaternion (norm 1 within {QUAT_NORM_TOL:g})",
                          _Shown(f"norm {norm[k]:.6g}"))
     q /= norm[:, None]
     t = cols["t"]
+    big = np.abs(t) > MAX_STREAM_TIME_S
+    if big.any():
+        k = int(np.argmax(big))
+        raise InputError(rel, f"line {tab.lines[k]}, column {names['t']}",
+                         "a time in seconds (this is milli-, micro- or nanoseconds: divide it "
+                         "to seconds)", _Shown(repr(float(t[k]))))
     p = np.stack([cols["x"], cols["y"], cols["z"]], axis=1) * ctx.scale
     order = np.argsort(t, kind="stable")
     t = t[order]

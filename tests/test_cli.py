@@ -235,3 +235,70 @@ def test_quiet_import_plus(tmp_path):
     proc = run_cli("import-plus", cfg, seq, tmp_path / "rec", "--quiet")
     assert proc.returncode == 0 and proc.stdout == "" and proc.stderr == ""
     assert (tmp_path / "rec" / "dataset.yaml").is_file()
+
+
+def _rewrite_stream(src: Path, dst: Path, header: list[str], order: list[str], scale_t=1.0,
+                    offset_t=0.0):
+    """Copy a simulated dataset, its robot.csv with columns renamed and reordered:
+    ``order`` names the canonical column (t,x,y,z,qw,qx,qy,qz) behind each header cell."""
+    import shutil
+
+    shutil.copytree(src, dst)
+    lines = (src / "robot.csv").read_text().splitlines()
+    canon = lines[0].split(",")
+    out = [",".join(header)]
+    for line in lines[1:]:
+        cells = dict(zip(canon, line.split(",")))
+        if scale_t != 1.0 or offset_t:
+            cells["t"] = repr(float(cells["t"]) * scale_t + offset_t)
+        out.append(",".join(cells[c] for c in order))
+    (dst / "robot.csv").write_text("\n".join(out) + "\n")
+    return dst
+
+
+def test_pose_logs_in_either_quaternion_order_and_logger_spellings_agree(tmp_path):
+    """The same robot log written qw-first, qw-last (xyzw, as ROS and SciPy do) and as a
+    logger writes it (timestamp, tx,ty,tz, q_x..q_w, upper case): one result."""
+    src = simulate("bxp", tmp_path / "src", seed=4)
+    variants = {
+        "wxyz": (["t", "x", "y", "z", "qw", "qx", "qy", "qz"], None),
+        "xyzw": (["t", "x", "y", "z", "qx", "qy", "qz", "qw"], None),
+        "logger": (["timestamp", "TX", "TY", "TZ", "q_x", "q_y", "q_z", "q_w"],
+                   ["t", "x", "y", "z", "qx", "qy", "qz", "qw"]),
+    }
+    results = {}
+    for name, (header, order) in variants.items():
+        d = _rewrite_stream(src, tmp_path / name, header,
+                            order or [h.lower() for h in header])
+        proc = run_cli("calibrate", d, "--out", tmp_path / f"out_{name}", "--quiet")
+        assert proc.returncode == 0, proc.stderr
+        results[name] = yaml.safe_load((tmp_path / f"out_{name}" / "result.yaml").read_text())
+    for name in ("xyzw", "logger"):
+        a, b = results["wxyz"]["transforms"], results[name]["transforms"]
+        for k in a:
+            assert np.allclose(a[k]["matrix"], b[k]["matrix"], rtol=0, atol=1e-9), name
+            assert np.allclose(a[k]["covariance"], b[k]["covariance"], rtol=1e-6), name
+    truth = yaml.safe_load((src / "truth.yaml").read_text())["transforms"]["T_flange_image"]
+    est = np.asarray(results["xyzw"]["transforms"]["T_flange_image"]["matrix"])
+    assert np.linalg.norm(est[:3, 3] - np.asarray(truth["matrix"])[:3, 3]) < 1.0  # mm
+
+
+@pytest.mark.parametrize("case", ["two time columns", "no quaternion", "nanoseconds"])
+def test_pose_log_that_is_ambiguous_is_refused_in_one_line(tmp_path, case):
+    src = simulate("bxp", tmp_path / "src", seed=4)
+    canon = ["t", "x", "y", "z", "qw", "qx", "qy", "qz"]
+    if case == "two time columns":
+        d = _rewrite_stream(src, tmp_path / "d", ["t", "timestamp"] + canon[1:], ["t"] + canon)
+        want = ["robot.csv", "line 1, column timestamp", "a single column for t"]
+    elif case == "no quaternion":
+        d = _rewrite_stream(src, tmp_path / "d", canon[:4] + ["rx", "ry", "rz", "rw"],
+                            canon[:4] + ["qx", "qy", "qz", "qw"])
+        want = ["robot.csv", "line 1, column qw", "t,x,y,z,qw,qx,qy,qz"]
+    else:  # a logger's epoch nanoseconds (the stream fails before the observations)
+        d = _rewrite_stream(src, tmp_path / "d", canon, canon, scale_t=1e9, offset_t=1.7e18)
+        want = ["robot.csv", "line 2, column t", "a time in seconds"]
+    proc = run_cli("calibrate", d, "--out", tmp_path / "out")
+    assert proc.returncode == EXIT_BAD_INPUT, proc.stdout
+    [line] = proc.stderr.strip().splitlines()
+    for w in want:
+        assert w in line, (w, line)
