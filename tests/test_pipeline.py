@@ -22,7 +22,7 @@ from factorcal.detect_board import chessboard_dataset
 from factorcal.errors import InputError
 from factorcal.solve import calibrate
 
-from plus_data import CFG, HAVE_DATA, PLUS_IMAGE_TO_PROBE, SEQ, needs_data
+from plus_data import CFG, PLUS_IMAGE_TO_PROBE, SEQ, needs_data
 
 IMAGES = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "opencv_left_chessboard"
 needs_images = pytest.mark.skipif(not (IMAGES / "left_intrinsics.yml").is_file(),
