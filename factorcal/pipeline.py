@@ -170,7 +170,9 @@ def needs_detection(dataset) -> bool:
     if not isinstance(doc, dict) or not doc.get("images"):
         return False
     obs = doc.get("observations")
-    return obs == [] or bool(isinstance(obs, list) and pending_observations(dataset, doc))
+    if obs == []:  # an imported PLUS recording: its metafile, no observations yet
+        return str(doc["images"]).lower().endswith(".mha")
+    return bool(isinstance(obs, list) and pending_observations(dataset, doc))
 
 
 def with_observations(dataset, out, *, quiet: bool = False, log=print) -> Path:
