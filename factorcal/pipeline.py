@@ -140,11 +140,31 @@ def detect_wires_observation(job: DetectionJob) -> dict:
     return {"frames": len(frames), "found": found, "rows": len(rows)}
 
 
-#: Target kind -> detector (see the module docstring). ``point`` (cross-wire, sphere) is left
-#: for factorcal.detect_us to fill in.
+def _detect_us_observation(job: DetectionJob, kind: str) -> dict:
+    """A cross-wire (``t,u,v,quality``) or a sphere section (``t,u,v,r,quality``) in every
+    ``<t>.png`` of the images folder, by :mod:`factorcal.detect_us` (seed 002's pipeline); the
+    sphere's aspect s_u / s_v from the sensor's pixel spacing when it is given."""
+    from .detect_us import detect_folder, write_observation_csv
+
+    if job.images.is_file():
+        raise InputError("dataset.yaml", "images", f"a folder of <t>.png B-mode frames for a "
+                         f"{kind} target", Finding(f"{job.images.name}, a file"))
+    params = None
+    spacing = job.sensor.get("pixel_spacing")
+    if kind == "sphere" and isinstance(spacing, (list, tuple)) and len(spacing) == 2:
+        params = {"aspect": float(spacing[0]) / float(spacing[1])}
+    rows, summary = detect_folder(job.images, kind, quiet=not job.progress, params=params)
+    write_observation_csv(rows, job.out_file)
+    return {"frames": summary["frames"], "found": summary["found"], "rows": len(rows),
+            "reasons": summary.get("reasons", {})}
+
+
+#: Target kind -> detector (see the module docstring).
 DETECTORS: dict[str, Callable[[DetectionJob], dict]] = {
     "wires": detect_wires_observation,
     "checkerboard": detect_board_observation,
+    "point": lambda job: _detect_us_observation(job, "crosswire"),
+    "sphere": lambda job: _detect_us_observation(job, "sphere"),
 }
 
 

@@ -218,3 +218,26 @@ def test_a_missing_file_without_images_is_the_loaders_error(tmp_path):
                            str(tmp_path / "out")], capture_output=True, text=True)
     assert proc.returncode == 2
     assert "observations[0].file" in proc.stderr and "does not exist" in proc.stderr
+
+
+def test_rendered_crosswire_frames_to_result_in_one_command(tmp_path):
+    """Seed 002's cross-wire twin from raw B-mode frames: the dataset carries only images
+    and a pending us_points.csv; `factorcal calibrate` segments them (detect_us) and lands
+    within 4 sigma of the truth."""
+    import gtsam
+
+    from factorcal.datasets.bmode import render_observations
+
+    d = simulate("crosswire_tracked", tmp_path / "cw", seed=1, n=40)
+    render_observations(d, quiet=True)
+    (d / "us_points.csv").unlink()  # only the images remain
+    assert main(["calibrate", str(d), "--out", str(tmp_path / "res"), "--quiet"]) == 0
+    res = yaml.safe_load((tmp_path / "res" / "result.yaml").read_text())
+    truth = yaml.safe_load((d / "truth.yaml").read_text())
+    e = res["transforms"]["T_probe_marker_image"]
+    delta = gtsam.Pose3.Logmap(gtsam.Pose3(np.asarray(e["matrix"], float)).between(
+        gtsam.Pose3(np.asarray(truth["transforms"]["T_probe_marker_image"]["matrix"], float))))
+    z = delta / np.sqrt(np.diag(np.asarray(e["covariance"])))
+    assert np.all(np.abs(z) < 4.0), z
+    assert (tmp_path / "res" / "dataset" / "us_points.csv").is_file()
+    assert not (d / "us_points.csv").exists()  # nothing written into the input
