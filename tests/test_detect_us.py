@@ -138,11 +138,14 @@ def test_detect_folder_csv_and_cli(tmp_path, capsys):
     assert [r[0] for r in rows] == [f"{k * 0.5:.6f}" for k in range(4)]
     assert np.allclose([r[1:3] for r in rows], pts, atol=0.3)
     out = tmp_path / "cw.csv"
-    assert main(["detect", str(frames), "--crosswire", "--out", str(out), "--quiet"]) == 0
+    assert main(["detect", str(frames), "--crosswire", "--out", str(out)]) == 0
     lines = out.read_text().splitlines()
     assert lines[0] == "t,u,v,quality" and len(lines) == 5
     assert lines[1].split(",")[0] == "0.000000"
     assert "found in 4 of 5 frames" in capsys.readouterr().out
+    out.unlink()
+    assert main(["detect", str(frames), "--crosswire", "--out", str(out), "--quiet"]) == 0
+    assert out.read_text().splitlines() == lines and capsys.readouterr().out == ""
     # sphere rows carry r
     write_observation_csv([("1.000000", 300.0, 250.0, 110.0, 0.9)], tmp_path / "s.csv")
     assert (tmp_path / "s.csv").read_text().splitlines() == ["t,u,v,r,quality",
