@@ -23,6 +23,7 @@ import csv
 import io
 import os
 import shutil
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -154,6 +155,11 @@ def _detect_us_observation(job: DetectionJob, kind: str) -> dict:
     if kind == "sphere" and isinstance(spacing, (list, tuple)) and len(spacing) == 2:
         params = {"aspect": float(spacing[0]) / float(spacing[1])}
     rows, summary = detect_folder(job.images, kind, quiet=not job.progress, params=params)
+    if not rows:
+        reasons = ", ".join(f"{r} {n}" for r, n in summary.get("reasons", {}).items())
+        raise InputError("dataset.yaml", "images", f"frames in which the {kind} detector finds "
+                         "the target", Finding(f"none of {summary['frames']} in "
+                                               f"{job.images.name} ({reasons})"))
     write_observation_csv(rows, job.out_file)
     return {"frames": summary["frames"], "found": summary["found"], "rows": len(rows),
             "reasons": summary.get("reasons", {})}
@@ -236,7 +242,10 @@ def with_observations(dataset, out, *, quiet: bool = False, log=print) -> Path:
             job = DetectionJob(dataset=tmp, doc=work_doc, index=i, entry=entry,
                                sensor=doc["sensors"][entry["sensor"]],
                                target=doc["targets"][entry["target"]], images=images_src,
-                               out_file=tmp / entry["file"], progress=not quiet)
+                               out_file=tmp / entry["file"],
+                               # a bar only on a terminal: logs and pipes keep stderr to the
+                               # one-line errors
+                               progress=not quiet and sys.stderr.isatty())
             summaries[i] = DETECTORS[job.target["kind"]](job)
         # detectors may rewrite dataset.yaml (the PLUS one does): the entries as declared
         write_atomic(tmp / "dataset.yaml", yaml.safe_dump(work_doc, sort_keys=False, width=100))

@@ -307,13 +307,14 @@ def validation_metrics(result, dataset) -> dict:
     "dataset": str, "source": str, ...}``."""
     held = held_out_residuals(result, dataset)
     try:
-        from .validate import validate
+        from .validate import flat_metrics, validate
     except ModuleNotFoundError as err:
         if err.name not in ("factorcal.validate",):
             raise
         return held
-    out = dict(validate(result, dataset))
-    out["metrics"] = {**dict(out.get("metrics") or {}), **held["metrics"]}
+    doc = validate(result, dataset)
+    out = {k: v for k, v in doc.items() if k != "metrics"}
+    out["metrics"] = {**flat_metrics(doc), **held["metrics"]}
     out.setdefault("dataset", held["dataset"])
     out["source"] = "factorcal.validate and held-out residuals"
     return out

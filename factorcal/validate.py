@@ -816,6 +816,35 @@ def run(args) -> int:
 # ================================================================================================
 
 
+def flat_metrics(doc: dict) -> dict:
+    """The figures of a ``factorcal-validation/1`` document as the report's flat table:
+    ``{"<label> <figure>": {"value", "unit", "std"?, "per_sample"?}}``. Every scalar figure
+    (``precision``, ``accuracy``, ``inplane_rms_px``, ...) and the mean of every statistics
+    block (``pre_stats``, ``inplane``, ``reprojection_3d``, ...) becomes one row; a block's
+    per-sample values, where the entry carries them (``pre`` for ``pre_stats``), come along."""
+    out = {}
+    for label, m in (doc.get("metrics") or {}).items():
+        unit = m.get("unit", doc.get("length_unit", ""))
+        for key, v in m.items():
+            if key in ("kind", "file", "count", "unit", "angle_unit", "frame") or key.endswith(
+                    "_unit"):
+                continue
+            row_unit = "px" if key.endswith("_px") else (
+                m.get("angle_unit", "deg") if "deg" in key or "rotation" in key else unit)
+            if isinstance(v, (int, float)) and not isinstance(v, bool):
+                out[f"{label} {key}"] = {"value": float(v), "unit": row_unit}
+            elif isinstance(v, dict) and isinstance(v.get("mean"), (int, float)):
+                row = {"value": float(v["mean"]), "unit": row_unit}
+                if isinstance(v.get("std"), (int, float)):
+                    row["std"] = float(v["std"])
+                samples = m.get(key[: -len("_stats")]) if key.endswith("_stats") else None
+                if isinstance(samples, list) and samples and all(
+                        isinstance(x, (int, float)) for x in samples):
+                    row["per_sample"] = [float(x) for x in samples]
+                out[f"{label} {key} mean"] = row
+    return out
+
+
 def holdout_split(dataset_dir, calib_dir, valid_dir, every: int = 4) -> tuple[Path, Path]:
     """Split a dataset by time into a calibration set and a held-out set: every ``every``-th
     distinct time (of all streams and observations) goes to ``valid_dir``, the rest to
