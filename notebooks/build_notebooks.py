@@ -53,6 +53,7 @@ from IPython.display import Image, display
 from factorcal.datasets.rigs import simulate
 from factorcal.lie import so3_log
 from factorcal.report_html import write_report
+from factorcal.report import write_diagnostics
 from factorcal.result import write_result
 from factorcal.solve import calibrate
 
@@ -147,12 +148,15 @@ for name, value in sol.values.items():
 ## 5. Write the result and the report
 
 `write_result` writes `result.yaml` (the `factorcal-result/1` format: values in the dataset's
-unit, sigmas, covariances, residual statistics, outliers, warnings) atomically. `write_report`
-turns it into `report.html` and `report.md` with PNG figures beside them.
+unit, sigmas, covariances, residual statistics, outliers, warnings) atomically;
+`write_diagnostics` adds every residual (`residuals.csv`) and the chi-square test per
+observation (`consistency.yaml`). `write_report` turns them into `report.html` and `report.md`
+with PNG figures beside them (histograms, residuals over time, the chi-square table).
 """),
     code("""
 res_dir = work / "result"
 write_result(sol, res_dir)
+write_diagnostics(sol, res_dir)
 html, md_path = write_report(res_dir)
 for f in sorted(res_dir.iterdir()):
     print(" ", f.name)
