@@ -10,6 +10,8 @@ Rigs:
     bxp                seed 004: robot-held probe, cross-wire fixed in the base, no tracker.
     crosswire_tracked  seed 002: tracked probe, tracked phantom with a cross-wire at a CAD point.
     zphantom_tracked   seed 002: tracked probe, tracked Z phantom (three N layers 10 mm apart).
+    sphere_tracked     seed 002: tracked probe, tracked 30 mm sphere phantom (centre unknown),
+                       the circles where the image planes of seed 002's sweeps cut it.
     robotic_us         seed 002's whole cell: robot-held tracked probe, Z phantom; tracker in
                        the base, marker on the flange, image in the marker, spacing all unknown.
     handeye            seed 004: eye-in-hand camera, 8x6 board of 25 mm, unknown intrinsics.
@@ -255,6 +257,125 @@ def rig_crosswire_tracked(rng, seed, n=160):
                    "sigma_elevation": US_SIGMA_ELEVATION_MM},
                   "us_points.csv", ["t", "u", "v"], _us_rows(t, uv, rng))
     return w
+
+
+#: Seed 002's sphere phantom: 30 mm diameter.
+SPHERE_RADIUS_MM = 15.0
+#: Seed 002's sphere scan: rotations of +-30 deg about each probe axis, translations of +-5 mm
+#: along each, one after the other from the aligned start.
+SPHERE_SWEEP_DEG = 30.0
+SPHERE_SWEEP_MM = 5.0
+#: A circle is detected when its radius is at least this share of the sphere's and it lies
+#: wholly inside the image (a circle fit to a small or clipped contour is not trusted).
+SPHERE_MIN_CIRCLE_FRACTION = 0.2
+
+
+def _sphere_sweep(rng, frames_per_motion, p_world_centre, R_nominal, spacing):
+    """Seed 002's sphere scan: T_world_image of every frame that shows the whole circle, and the
+    true circle centre (u, v) and radius along u (pixels).
+
+    Start: the probe above the sphere, its centre in the middle of the image at about 27 mm
+    depth, with an alignment error of a few millimetres (in plane and out of it). Then six
+    motions, each 0 -> +max -> -max -> 0: rotations about the image x, y and z axes through
+    the middle of the probe face (pixel (W/2, 0)), then translations along them, so the planes
+    cut the sphere at distances d from 0 to about 14 mm."""
+    W, H = US_SIZE
+    R_sphere = SPHERE_RADIUS_MM * MM
+    u0, v0 = W / 2 + rng.normal() * 10.0, 260.0 + rng.normal() * 10.0
+    e0 = rng.normal() * 1.5 * MM  # out-of-plane alignment error of the start
+    q0 = np.array([spacing[0] * u0, spacing[1] * v0, e0])  # sphere centre, start image frame
+    R0 = R_nominal
+    t0 = p_world_centre - R0 @ q0
+    face = np.array([spacing[0] * W / 2, 0.0, 0.0])  # rotation centre, image frame
+    s = np.linspace(0.0, 1.0, frames_per_motion, endpoint=False)
+    profile = np.interp(s, [0, 0.25, 0.75, 1.0], [0.0, 1.0, -1.0, 0.0])
+    R_list, t_list = [], []
+    for axis in range(3):  # rotations T_start_image = Rot about `face`
+        rv = np.zeros((frames_per_motion, 3))
+        rv[:, axis] = np.radians(SPHERE_SWEEP_DEG) * profile
+        Rk = Rotation.from_rotvec(rv).as_matrix()
+        R_list.append(Rk)
+        t_list.append(face - np.einsum("nij,j->ni", Rk, face))
+    for axis in range(3):  # translations
+        tk = np.zeros((frames_per_motion, 3))
+        tk[:, axis] = SPHERE_SWEEP_MM * MM * profile
+        R_list.append(np.broadcast_to(np.eye(3), (frames_per_motion, 3, 3)))
+        t_list.append(tk)
+    R_si, t_si = np.concatenate(R_list), np.concatenate(t_list)
+    R_wi, t_wi = compose(np.broadcast_to(R0, R_si.shape), np.broadcast_to(t0, t_si.shape),
+                         R_si, t_si)
+    Ri, ti = inverse(R_wi, t_wi)
+    q = np.einsum("nij,j->ni", Ri, p_world_centre) + ti  # sphere centre, each image frame
+    rho = np.sqrt(np.maximum(R_sphere**2 - q[:, 2] ** 2, 0.0))
+    u, v = q[:, 0] / spacing[0], q[:, 1] / spacing[1]
+    r_u, r_v = rho / spacing[0], rho / spacing[1]
+    seen = ((rho >= SPHERE_MIN_CIRCLE_FRACTION * R_sphere) & (u - r_u >= 0) & (u + r_u <= W)
+            & (v - r_v >= 0) & (v + r_v <= H))
+    return R_wi[seen], t_wi[seen], np.column_stack([u, v, r_u])[seen]
+
+
+def rig_sphere_tracked(rng, seed, frames_per_motion=30):
+    """Seed 002's sphere phantom: a tracked probe sweeps a 30 mm sphere in water (on a tracked
+    base); T_probe_marker_image, the pixel spacing and the sphere centre in the phantom marker
+    frame are unknown. Each frame gives the circle (centre and radius, 0.5 px) where the image
+    plane cuts the sphere."""
+    w = RigWriter("sphere_tracked", seed, rng)
+    spacing = np.array(US_SPACING_MM) * MM
+    R_mi, p_mi = _probe_image_offset(rng, 120.0)
+    R_tp, p_tp = _tracker_scene(rng)
+    p_phantom_centre = np.array([0.025, 0.025, -0.035]) + rng.normal(size=3) * 0.002
+    p_tracker_centre = R_tp @ p_phantom_centre + p_tp
+    R_nominal = R_tp @ np.column_stack([[1, 0, 0], [0, 0, -1], [0, 1, 0]]).astype(float)
+    R_ti, t_ti, uvr = _sphere_sweep(rng, frames_per_motion, p_tracker_centre, R_nominal, spacing)
+    n = len(R_ti)
+    R_tm, t_tm = compose(R_ti, t_ti, *inverse(R_mi, p_mi))
+    t = np.arange(n) / 30.0
+    w.stream("tracker", "probe_marker", "tracker_probe.csv", t, R_tm, t_tm, TRACKER_SIGMA)
+    w.stream("tracker", "phantom_marker", "tracker_phantom.csv", t,
+             np.broadcast_to(R_tp, (n, 3, 3)), np.broadcast_to(p_tp, (n, 3)), TRACKER_SIGMA)
+    w.unknown("probe_marker", "image", R_mi, p_mi)
+    _us_sensor(w, spacing)
+    w.targets["sphere"] = {"kind": "sphere", "frame": "phantom_marker",
+                           "radius": SPHERE_RADIUS_MM}
+    w.truth["points"]["sphere"] = [float(x / MM) for x in p_phantom_centre]
+    noisy = uvr + rng.normal(size=uvr.shape) * US_SIGMA_PX
+    rows = [[f"{a:.6f}", f"{b[0]:.4f}", f"{b[1]:.4f}", f"{b[2]:.4f}"] for a, b in zip(t, noisy)]
+    w.observation({"sensor": "us", "target": "sphere", "sigma_px": US_SIGMA_PX},
+                  "us_spheres.csv", ["t", "u", "v", "r"], rows)
+    return w
+
+
+def sphere_centre_as_point(src_dir, out_dir) -> Path:
+    """Seed 002's sphere method on the same data: every sphere target becomes a point target
+    (its centre, same frame and position if any) and every sphere observation a US point
+    observation of the circle centre (``t,u,v``, the radius dropped, the default beam-width
+    elevation sigma), as if the circle centre were the sphere centre. Everything else is copied.
+    Returns ``out_dir``."""
+    src, out = Path(src_dir), Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    doc = yaml.safe_load((src / "dataset.yaml").read_text())
+    spheres = {name for name, g in doc["targets"].items() if g["kind"] == "sphere"}
+    for name in spheres:
+        g = doc["targets"][name]
+        doc["targets"][name] = {"kind": "point", "frame": g["frame"],
+                                **({"position": g["position"]} if "position" in g else {})}
+    for f in src.iterdir():
+        if f.is_file() and f.name != "dataset.yaml":
+            (out / f.name).write_bytes(f.read_bytes())
+    for o in doc["observations"]:
+        if o["target"] not in spheres:
+            continue
+        with open(src / o["file"], newline="") as fh:
+            table = list(csv.DictReader(fh))
+        name = Path(o["file"]).stem + "_centres.csv"
+        with open(out / name, "w", newline="") as fh:
+            wr = csv.writer(fh)
+            wr.writerow(["t", "u", "v"])
+            wr.writerows([[row["t"], row["u"], row["v"]] for row in table])
+        o.pop("sigma_radius_px", None)
+        o["file"] = name
+    (out / "dataset.yaml").write_text(yaml.safe_dump(doc, sort_keys=False))
+    return out
 
 
 def zphantom_wires_mm():
@@ -591,6 +712,7 @@ RIGS = {
     "bxp": rig_bxp,
     "crosswire_tracked": rig_crosswire_tracked,
     "zphantom_tracked": rig_zphantom_tracked,
+    "sphere_tracked": rig_sphere_tracked,
     "robotic_us": rig_robotic_us,
     "handeye": rig_handeye,
     "camera_intrinsics": rig_camera_intrinsics,

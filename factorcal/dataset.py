@@ -58,11 +58,15 @@ MM_DATASET_MIN_EXTENT = 5.0
 M_DATASET_MAX_EXTENT = 50.0
 DEFAULT_SIGMA_ELEVATION_M = 1e-3  # 1 mm beam thickness, whatever the dataset's unit
 DEFAULT_POINT_PAIR_SIGMA_M = 1e-4  # 0.1 mm
+#: A detected circle (sphere target) larger than the sphere by this factor, with the spacing
+#: known, means a wrong radius or length unit (the noise of a circle fit is far smaller).
+SPHERE_CIRCLE_MAX_RATIO = 1.5
 
 # sensor kind, target kind -> observation kind
 _PAIRS = {
     ("ultrasound", "point"): "us_point",
     ("ultrasound", "wires"): "us_wire",
+    ("ultrasound", "sphere"): "us_sphere",
     ("camera", "checkerboard"): "corner",
     ("pointer", "point"): "point_pair",
 }
@@ -71,12 +75,14 @@ _PAIRS_TEXT = ", ".join(f"{s}+{t}" for s, t in _PAIRS)
 _OBS_COLUMNS = {
     "us_point": ("t", "u", "v"),
     "us_wire": ("t", "u", "v", "wire"),
+    "us_sphere": ("t", "u", "v", "r"),  # r: circle radius in pixels along u
     "corner": ("t", "corner", "u", "v"),
     "point_pair": ("t",),
 }
 _OBS_KEYS = {
     "us_point": ("sensor", "target", "file", "sigma_px", "sigma_elevation"),
     "us_wire": ("sensor", "target", "file", "sigma_px", "sigma_elevation"),
+    "us_sphere": ("sensor", "target", "file", "sigma_px", "sigma_radius_px"),
     "corner": ("sensor", "target", "file", "sigma_px"),
     "point_pair": ("sensor", "target", "file", "sigma"),
 }
@@ -133,13 +139,14 @@ class Sensor:
 @dataclass
 class Target:
     name: str
-    kind: str  # 'point' | 'checkerboard' | 'wires'
+    kind: str  # 'point' | 'checkerboard' | 'wires' | 'sphere'
     frame: str
-    position: np.ndarray | None = None  # (3,) m in `frame` (point); None = unknown
+    position: np.ndarray | None = None  # (3,) m in `frame` (point, sphere centre); None = unknown
     rows: int | None = None  # inner corners (checkerboard)
     cols: int | None = None
     square: float | None = None  # metres (checkerboard)
     wires: np.ndarray | None = None  # (W, 2, 3) metres in `frame` (wires)
+    radius: float | None = None  # metres (sphere)
 
     def board_points(self) -> np.ndarray:
         """Inner-corner positions in the board frame, (rows*cols, 3): j = r*cols + c at
@@ -159,7 +166,7 @@ class Observation:
     sensor: str
     target: str
     file: str
-    kind: str  # 'us_point' | 'us_wire' | 'corner' | 'point_pair'
+    kind: str  # 'us_point' | 'us_wire' | 'us_sphere' | 'corner' | 'point_pair'
     t: np.ndarray  # (N,) seconds, in file order
     uv: np.ndarray | None  # (N, 2) pixels (image observations)
     corner: np.ndarray | None  # (N,) int (corner)
@@ -168,6 +175,8 @@ class Observation:
     sigma_px: float = 0.0  # pixels (image observations; 0 for point_pair)
     sigma_elevation: float = DEFAULT_SIGMA_ELEVATION_M  # metres (ultrasound)
     sigma: float = DEFAULT_POINT_PAIR_SIGMA_M  # metres (point_pair)
+    radius_px: np.ndarray | None = None  # (N,) circle radius along u, pixels (us_sphere)
+    sigma_radius_px: float | None = None  # pixels (us_sphere; sigma_px unless given)
 
     def __len__(self) -> int:
         return int(self.t.shape[0])
@@ -708,6 +717,7 @@ def _targets(ctx: _Ctx, v) -> dict[str, Target]:
         "point": ("kind", "frame", "position"),
         "checkerboard": ("kind", "frame", "rows", "cols", "square"),
         "wires": ("kind", "frame", "wires"),
+        "sphere": ("kind", "frame", "radius", "position"),
     }
     out: dict[str, Target] = {}
     for name, g in v.items():
@@ -715,16 +725,21 @@ def _targets(ctx: _Ctx, v) -> dict[str, Target]:
             raise ctx.err(f"targets.{_fmt_key(name)}", "a target name (non-empty string)", _got(name))
         path = f"targets.{name}"
         g = ctx.mapping(g, path, what="a mapping {kind, frame, ...}")
-        kind = ctx.require(g, "kind", path, "one of point, checkerboard, wires")
+        kind = ctx.require(g, "kind", path, "one of point, checkerboard, wires, sphere")
         if not isinstance(kind, str) or kind not in allowed:
-            raise ctx.err(f"{path}.kind", "one of point, checkerboard, wires", _got(kind))
+            raise ctx.err(f"{path}.kind", "one of point, checkerboard, wires, sphere", _got(kind))
         ctx.mapping(g, path, allowed[kind])
         frame = ctx.string(ctx.require(g, "frame", path, "a frame name"), f"{path}.frame",
                            "a frame name (non-empty string)")
         target = Target(name=name, kind=kind, frame=frame)
-        if kind == "point":
+        if kind in ("point", "sphere"):
             if "position" in g:
                 target.position = ctx.vector(g["position"], 3, f"{path}.position") * ctx.scale
+        if kind == "sphere":
+            target.radius = ctx.length(
+                ctx.require(g, "radius", path, f"the sphere radius ({_unit_name(ctx)}, > 0)"),
+                f"{path}.radius", positive=True,
+                what=f"the sphere radius ({_unit_name(ctx)}, a number > 0)")
         elif kind == "checkerboard":
             target.rows = ctx.integer(ctx.require(g, "rows", path, "an integer >= 2"),
                                       f"{path}.rows", minimum=2,
@@ -734,7 +749,7 @@ def _targets(ctx: _Ctx, v) -> dict[str, Target]:
                                       what="a count of inner corners (integer >= 2)")
             target.square = ctx.length(ctx.require(g, "square", path, "a number > 0"),
                                        f"{path}.square", positive=True)
-        else:
+        elif kind == "wires":
             wp = f"{path}.wires"
             ws = ctx.require(g, "wires", path, "a list of wires [[x,y,z],[x,y,z]]")
             if not isinstance(ws, list) or not ws:
@@ -758,7 +773,8 @@ def _observations(ctx: _Ctx, root: Path, v, sensors: dict[str, Sensor],
     # image observations; its pose-chain factors come from the transforms (DESIGN.md section 5).
     if not isinstance(v, list):
         raise ctx.err("observations", "a list of {sensor, target, file, ...} (may be [])", _got(v))
-    every = ("sensor", "target", "file", "sigma_px", "sigma_elevation", "sigma")
+    every = ("sensor", "target", "file", "sigma_px", "sigma_elevation", "sigma",
+             "sigma_radius_px")
     out: list[Observation] = []
     for i, item in enumerate(v):
         path = f"observations[{i}]"
@@ -791,6 +807,10 @@ def _observations(ctx: _Ctx, root: Path, v, sensors: dict[str, Sensor],
         sig = DEFAULT_POINT_PAIR_SIGMA_M
         if "sigma" in item:
             sig = ctx.length(item["sigma"], f"{path}.sigma", positive=True)
+        sig_r = None
+        if "sigma_radius_px" in item:
+            sig_r = ctx.number(item["sigma_radius_px"], f"{path}.sigma_radius_px", positive=True,
+                               what="a number > 0 (pixels)")
         tab = _read_table(root, rel, ctx, f"{path}.file")
         t = tab.floats("t")
         uv = corner = wire = None
@@ -802,13 +822,37 @@ def _observations(ctx: _Ctx, root: Path, v, sensors: dict[str, Sensor],
                                  f"board {tname!r}")
         if kind == "us_wire":
             wire = tab.indices("wire", len(target.wires), f"wire index of target {tname!r}")
+        radius_px = _circle_radii(tab, sensor, target) if kind == "us_sphere" else None
         line = np.asarray(tab.lines, dtype=np.int64)
         _check_unique(tab, t, corner if corner is not None else wire,
                       "corner" if corner is not None else "wire")
         out.append(Observation(index=i, sensor=sname, target=tname, file=rel, kind=kind, t=t,
                                uv=uv, corner=corner, wire=wire, line=line, sigma_px=sigma_px,
-                               sigma_elevation=sig_el, sigma=sig))
+                               sigma_elevation=sig_el, sigma=sig, radius_px=radius_px,
+                               sigma_radius_px=sigma_px if sig_r is None else sig_r))
     return out
+
+
+def _circle_radii(tab: _Table, sensor: Sensor, target: Target) -> np.ndarray:
+    """Column ``r`` of a sphere observation: circle radii in pixels along u, each > 0; with the
+    spacing known, none may exceed the sphere's radius by SPHERE_CIRCLE_MAX_RATIO."""
+    r = tab.floats("r")
+    bad = ~(r > 0)
+    if bad.any():
+        k = int(np.argmax(bad))
+        raise InputError(tab.file, f"line {tab.lines[k]}, column r",
+                         "a circle radius in pixels > 0", _Shown(repr(float(r[k]))))
+    if sensor.pixel_spacing is not None:
+        limit = SPHERE_CIRCLE_MAX_RATIO * target.radius / sensor.pixel_spacing[0]
+        big = r > limit
+        if big.any():
+            k = int(np.argmax(big))
+            raise InputError(tab.file, f"line {tab.lines[k]}, column r",
+                             f"a circle radius of at most {limit:.1f} px (the radius of "
+                             f"sphere {target.name!r} is "
+                             f"{target.radius / sensor.pixel_spacing[0]:.1f} px along u)",
+                             _Shown(repr(float(r[k]))))
+    return r
 
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"

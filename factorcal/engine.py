@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
-from factorcal.factors import camera_corner, point_pair, pose_loop, us_point, us_wire
+from factorcal.factors import camera_corner, point_pair, pose_loop, us_point, us_sphere, us_wire
 
 from .errors import Finding, InputError
 from .frames import Chain, FrameGraph
@@ -38,7 +38,8 @@ from .lie import adjoint, compose, inverse
 
 POSE_DOF = 6
 #: Residual dimension per row of each kind.
-ROW_DIM = {"us_point": 3, "us_wire": 2, "corner": 2, "point_pair": 3, "loop": 6}
+ROW_DIM = {"us_point": 3, "us_wire": 2, "us_sphere": 3, "corner": 2, "point_pair": 3,
+           "loop": 6}
 #: A row of weight 0 (rejected) is whitened as if its variance were 1/MIN_WEIGHT times larger.
 MIN_WEIGHT = 1e-12
 #: Relative jitter added to a block covariance's diagonal if Cholesky fails (exactly singular).
@@ -134,7 +135,7 @@ class Problem:
             if s.kind == "camera" and s.intrinsics is None:
                 self._add(f"intrinsics/{name}", "intrinsics", 9, name)
         for name, g in self.ds.targets.items():
-            if g.kind == "point" and g.position is None:
+            if g.kind in ("point", "sphere") and g.position is None:
                 self._add(f"points/{name}", "point", 3, name)
         self.pose_var_of_edge = {
             v.ref: v for v in self.variables.values() if v.kind == "pose"
@@ -252,6 +253,8 @@ class Problem:
                 s = us_point.sigmas(grp.obs.sigma_px, grp.obs.sigma_elevation)
             elif grp.kind == "us_wire":
                 s = us_wire.sigmas(grp.obs.sigma_px)
+            elif grp.kind == "us_sphere":
+                s = us_sphere.sigmas(grp.obs.sigma_px, grp.obs.sigma_radius_px)
             elif grp.kind == "corner":
                 s = camera_corner.sigmas(grp.obs.sigma_px)
             else:
@@ -290,8 +293,11 @@ class Problem:
             return
         obs, rows = grp.obs, grp.rows
         target = self.ds.targets[obs.target]
-        if grp.kind in ("us_point", "us_wire", "corner"):
+        if grp.kind in ("us_point", "us_wire", "us_sphere", "corner"):
             grp.data["uv"] = obs.uv[rows]
+        if grp.kind == "us_sphere":
+            grp.data["uvr"] = np.column_stack([obs.uv[rows], obs.radius_px[rows]])
+            grp.data["sphere_radius"] = target.radius
         if grp.kind == "us_wire":
             w = target.wires[obs.wire[rows]]
             grp.data["a"], grp.data["b"] = w[:, 0], w[:, 1]
@@ -395,7 +401,7 @@ class Problem:
         s_name = f"pixel_spacing/{grp.obs.sensor}"
         p_name = f"points/{grp.obs.target}"
         k_name = f"intrinsics/{grp.obs.sensor}"
-        if grp.kind in ("us_point", "point_pair"):
+        if grp.kind in ("us_point", "us_sphere", "point_pair"):
             p = np.broadcast_to(param(p_name, target.position), (grp.n, 3))
         if grp.kind == "us_point":
             res, Jp, Jpt, Js, ok = us_point.residual(
@@ -406,6 +412,11 @@ class Problem:
                 R, t, grp.data["a"], grp.data["b"], grp.data["uv"],
                 param(s_name, sensor.pixel_spacing))
             extra[s_name] = Js
+        elif grp.kind == "us_sphere":
+            res, Jp, Jpt, Js, ok, _ = us_sphere.residual(
+                R, t, p, grp.data["uvr"], param(s_name, sensor.pixel_spacing),
+                grp.data["sphere_radius"])
+            extra[s_name], extra[p_name] = Js, Jpt
         elif grp.kind == "corner":
             res, Jp, JK, ok = camera_corner.residual(
                 R, t, grp.data["p_board"], grp.data["uv"], param(k_name, sensor.intrinsics))

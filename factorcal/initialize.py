@@ -7,7 +7,8 @@ The same loop over the frame graph serves every setup (no calibration "mode"):
 - loops (pose-chain cycles and camera views) with one uninitialised pose: average of the
   per-sample solutions (SciPy's rotation mean); with two: OpenCV's
   ``calibrateRobotWorldHandEye`` (AX = ZB), after rotating the loop into that form;
-- ultrasound points and wires: the linear BXp solution for ``c1 = s_u r1``, ``c2 = s_v r2``,
+- ultrasound points, sphere circle centres (taken for the sphere centre, see POINT_KINDS) and
+  wires: the linear BXp solution for ``c1 = s_u r1``, ``c2 = s_v r2``,
   ``t_X`` (and the point when unknown): a point gives 3 linear equations, a point on a known
   wire gives 2 (its offset from the line), so N/Z wire phantoms need no similar triangles;
 - point pairs: Kabsch (SciPy ``Rotation.align_vectors``) for the one uninitialised pose.
@@ -40,6 +41,15 @@ INLIER_ROUNDS = 3
 CAMERA_INLIER_ROUNDS = 2
 MIN_CUT_PX = 2.0
 PNP_RANSAC_PX = 3.0
+#: Observations whose linear start is a point seen in the image. A sphere's circle centre
+#: stands in for the sphere centre (seed 002's assumption, off by the distance d of the centre
+#: from the plane); the refine then fits the radii. The side of the plane each frame's centre
+#: lies on (the sign of d, which a radius cannot tell) is the side this start's pose puts it
+#: on. Lifting each circle centre off the plane by its d, with the side read from the previous
+#: pass, before the refine was tried and made the start worse on the sphere_tracked rig
+#: (48 seeds: median 3.0 deg vs 1.0 deg off, 4 starts outside the basin vs none): near the
+#: equator d is mostly noise (dd/drho = -rho/d) and the passes fed the spacing error back.
+POINT_KINDS = ("us_point", "us_sphere")
 
 
 def initial_values(problem: Problem) -> dict:
@@ -279,7 +289,7 @@ def _robot_world(items, n, init):
 def _solve_ultrasound(problem, init, views, pending):
     systems: dict = {}
     for grp in problem.groups:
-        if grp.kind not in ("us_point", "us_wire"):
+        if grp.kind not in ("us_point", "us_wire", "us_sphere"):
             continue
         items = _segments(problem, grp, init, pending)
         # chain image -> target = E1 * rest; E1 must be the only uninitialised pose
@@ -289,7 +299,8 @@ def _solve_ultrasound(problem, init, views, pending):
         sensor = grp.obs.sensor
         x_name = first[1] if first[0] == "var" else None
         s_name = f"pixel_spacing/{sensor}"
-        targets_pending = grp.kind == "us_point" and f"points/{grp.obs.target}" in pending
+        targets_pending = (grp.kind in POINT_KINDS
+                           and f"points/{grp.obs.target}" in pending)
         if x_name is None and s_name not in pending and not targets_pending:
             continue
         # B = T_target_n = rest^-1 ; X = T_n_image = E1^-1
@@ -307,7 +318,7 @@ def _solve_ultrasound(problem, init, views, pending):
 def _linear_bxp(problem, init, pending, sensor, x_name, parts):
     ds = problem.ds
     point_names = sorted(
-        {f"points/{g.obs.target}" for g, *_ in parts if g.kind == "us_point"} & pending
+        {f"points/{g.obs.target}" for g, *_ in parts if g.kind in POINT_KINDS} & pending
     )
     pcol = {name: 9 + 3 * k for k, name in enumerate(point_names)}
     nz = 9 + 3 * len(point_names)
@@ -319,7 +330,7 @@ def _linear_bxp(problem, init, pending, sensor, x_name, parts):
         A[:, :, 0:3] = RB * u[:, None, None]
         A[:, :, 3:6] = RB * v[:, None, None]
         A[:, :, 6:9] = RB
-        if grp.kind == "us_point":
+        if grp.kind in POINT_KINDS:
             target = ds.targets[grp.obs.target]
             name = f"points/{grp.obs.target}"
             if name in pcol:

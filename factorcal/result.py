@@ -106,6 +106,8 @@ def result_document(solution) -> dict:
         if "rms_px" in s:
             e["rms"] = _f(s["rms_px"])
             e["unit"] = "px"
+        if "rms_radius_px" in s:
+            e["rms_radius"] = _f(s["rms_radius_px"])
         if "rms_elevation" in s:
             e["rms_elevation"] = _f(s["rms_elevation"] / scale)
         if s["kind"] == "point_pair":

@@ -217,8 +217,10 @@ def residual_statistics(problem: Problem, values: dict):
         s["bound"] = robust_kernels.outlier_bound(m, len(res))
         s["outlier"] = s["z"] > s["bound"]
         kind = s["kind"]
-        if kind in ("us_point", "us_wire", "corner"):
+        if kind in ("us_point", "us_wire", "us_sphere", "corner"):
             s["rms_px"] = float(np.sqrt(np.mean(np.sum(res[:, :2] ** 2, axis=1))))
+        if kind == "us_sphere":  # circle radius, apart from its centre
+            s["rms_radius_px"] = float(np.sqrt(np.mean(res[:, 2] ** 2)))
         if kind == "us_point":
             s["rms_elevation"] = float(np.sqrt(np.mean(res[:, 2] ** 2)))
         if kind == "point_pair":
