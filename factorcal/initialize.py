@@ -42,14 +42,25 @@ CAMERA_INLIER_ROUNDS = 2
 MIN_CUT_PX = 2.0
 PNP_RANSAC_PX = 3.0
 #: Observations whose linear start is a point seen in the image. A sphere's circle centre
-#: stands in for the sphere centre (seed 002's assumption, off by the distance d of the centre
-#: from the plane); the refine then fits the radii. The side of the plane each frame's centre
-#: lies on (the sign of d, which a radius cannot tell) is the side this start's pose puts it
-#: on. Lifting each circle centre off the plane by its d, with the side read from the previous
-#: pass, before the refine was tried and made the start worse on the sphere_tracked rig
-#: (48 seeds: median 3.0 deg vs 1.0 deg off, 4 starts outside the basin vs none): near the
-#: equator d is mostly noise (dd/drho = -rho/d) and the passes fed the spacing error back.
+#: stands in for the sphere centre (seed 002's assumption), off by the distance d of the centre
+#: from the plane; so only the largest circles enter (SPHERE_START_RADIUS_SHARE), whose d is
+#: small, and the graph's refine then fits every circle's radius. The side of the plane each
+#: frame's centre lies on (the sign of d, which the radius cannot tell) starts as the side this
+#: start puts it on, right wherever d exceeds the start's few-millimetre elevation error; the
+#: residual is even and smooth in z, so the refine moves frames across the plane as needed.
+#: Measured on the sphere_tracked rig: start within 2.4 deg / 2.8 mm of the truth (48 seeds);
+#: with 20 % outliers up to 22 deg / 31 mm, from which the refine still converged (12 of 12).
+#: Tried and dropped: every circle in the BXp (starts up to 15 deg / 31 mm off; with 20 %
+#: outliers the refine then ended 64 mm RMS off, 6 seeds), and lifting each centre off the
+#: plane by its d with the side read from the previous pass (worse: near the equator d is
+#: mostly noise, dd/drho = -rho/d, and the passes fed the spacing error back).
 POINT_KINDS = ("us_point", "us_sphere")
+#: Sphere start: only circles whose radius is at least this share of the radii's
+#: SPHERE_START_QUANTILE (the largest circles, a quantile so that a mis-fit huge circle does not
+#: set the bar) enter the linear BXp; their centres are within about sqrt(1 - share^2) R = 0.24 R
+#: of the sphere centre.
+SPHERE_START_RADIUS_SHARE = 0.97
+SPHERE_START_QUANTILE = 0.95
 
 
 def initial_values(problem: Problem) -> dict:
@@ -346,9 +357,18 @@ def _linear_bxp(problem, init, pending, sensor, x_name, parts):
             P = np.eye(3) - d[:, :, None] * d[:, None, :]  # removes the along-wire component
             A = P @ A
             b = np.einsum("nij,nj->ni", P, a - tB)
+        if grp.kind == "us_sphere":  # only circles cut near the centre: they are near it
+            rho = grp.data["uvr"][:, 2]
+            near = rho >= SPHERE_START_RADIUS_SHARE * np.quantile(rho, SPHERE_START_QUANTILE)
+            A, b = A[near], b[near]
         A_rows.append(A)
         b_rows.append(b)
-    z = robust_lstsq(np.concatenate(A_rows), np.concatenate(b_rows))
+    # Circles as points carry model errors up to SPHERE_START_RADIUS_SHARE's 0.24 R, as large
+    # as the residual scale: the least median of squares then cannot tell a nearly degenerate
+    # subset's fit (one seed of 48: 94 mm off) from the truth. Least squares over all of them,
+    # then the inlier rounds, instead.
+    spheres = any(g.kind == "us_sphere" for g, *_ in parts)
+    z = robust_lstsq(np.concatenate(A_rows), np.concatenate(b_rows), lmeds=not spheres)
     if z is None:
         return set()
     c1, c2, tX = z[0:3], z[3:6], z[6:9]
@@ -373,11 +393,12 @@ def _linear_bxp(problem, init, pending, sensor, x_name, parts):
     return solved
 
 
-def robust_lstsq(A: np.ndarray, b: np.ndarray):
+def robust_lstsq(A: np.ndarray, b: np.ndarray, lmeds: bool = True):
     """Solve the stacked linear system A (N, r, nz) z = b (N, r) of N measurements so that
     gross mis-detections do not spoil it: least median of squares over random subsets of
-    measurements (each subset about twice the minimal size), then least squares on the inliers
-    of the best subset, refined a few rounds. None if the full system is rank deficient."""
+    measurements (each subset about twice the minimal size; ``lmeds=False``: the least squares
+    solution of all instead), then least squares on the inliers of the best subset, refined a
+    few rounds. None if the full system is rank deficient."""
     N, r, nz = A.shape
     flat_A, flat_b = A.reshape(-1, nz), b.reshape(-1)
     z, _, rank, _ = np.linalg.lstsq(flat_A, flat_b, rcond=None)
@@ -390,7 +411,7 @@ def robust_lstsq(A: np.ndarray, b: np.ndarray):
     best, best_median = z, np.median(sizes(z))
     subset = min(N, int(np.ceil(2 * nz / min(r, 2))))
     rng = np.random.default_rng(0)  # deterministic: same input, same output
-    if subset < N:
+    if subset < N and lmeds:
         for _ in range(LMEDS_TRIALS):
             idx = rng.choice(N, subset, replace=False)
             zs, _, rk, _ = np.linalg.lstsq(A[idx].reshape(-1, nz), b[idx].reshape(-1),
