@@ -154,6 +154,14 @@ def _detect_us_observation(job: DetectionJob, kind: str) -> dict:
     spacing = job.sensor.get("pixel_spacing")
     if kind == "sphere" and isinstance(spacing, (list, tuple)) and len(spacing) == 2:
         params = {"aspect": float(spacing[0]) / float(spacing[1])}
+    elif kind == "sphere":
+        # a circle in the plane is an ellipse in pixels unless s_u = s_v; with the spacing
+        # unknown the detector can only assume square pixels (a 10 % aspect biases the probe
+        # translation by several sigma on the sphere_tracked twin)
+        print(f"factorcal: warning: {job.entry['file']}: sphere sections detected assuming "
+              "square pixels (the sensor's pixel_spacing is unknown); give the nominal "
+              "spacing as a value, or detect with factorcal detect --sphere --aspect "
+              "S_U/S_V", file=sys.stderr)
     rows, summary = detect_folder(job.images, kind, quiet=not job.progress, params=params)
     if not rows:
         reasons = ", ".join(f"{r} {n}" for r, n in summary.get("reasons", {}).items())
