@@ -153,6 +153,11 @@ class Problem:
         #: Whitening held fixed (per block size: the inverse Cholesky factors), or None: then
         #: every evaluation whitens with the noise at its own point (see freeze_whitening).
         self.frozen_whitening: dict | None = None
+        #: Stream samples moved to their posterior (see correct_streams): stream edge index ->
+        #: (n_samples, 6) delta, and the residual offset J_delta * delta that keeps the
+        #: residual the linear prediction at the measured samples. None: no correction.
+        self.stream_delta: dict | None = None
+        self.stream_offset: np.ndarray | None = None
 
     # --- variables ---------------------------------------------------------------------------
     def _add(self, name, kind, dim, ref):
@@ -378,6 +383,8 @@ class Problem:
         elif e.kind == "stream":
             idx = grp.samples[i]
             R, t = e.stream.R[idx], e.stream.p[idx]
+            if self.stream_delta is not None and i in self.stream_delta:
+                R, t = compose(R, t, *se3_exp(self.stream_delta[i][idx]))
         elif e.kind == "per_sample":
             poses = [values[name] for name in grp.data["sample_vars"][i]]
             R, t = np.stack([p[0] for p in poses]), np.stack([p[1] for p in poses])
@@ -496,6 +503,8 @@ class Problem:
             if v_chain is not None:
                 J[sl, self.var_cols[dt_name]] += np.einsum(
                     "nmk,nk->nm", Jp, v_chain[grp.uidx]).reshape(-1, 1)
+        if self.stream_offset is not None:
+            r -= self.stream_offset
         return r, J, Jd, valid
 
     def _residual(self, grp: Group, R, t, values):
@@ -558,6 +567,61 @@ class Problem:
         self.frozen_whitening = None
         r, J, Jd, _ = self.evaluate(values, want_parameters=False)
         self.frozen_whitening = {d: np.linalg.inv(L) for d, L in self._block_factors(Jd)}
+
+    def correct_streams(self, values: dict) -> None:
+        """Move every stream sample to its posterior mean given the current estimate, and keep
+        the residual the linear prediction at the measured sample.
+
+        The block whitening is the Schur complement of one pose per stream sample, taken at
+        the measured sample (delta = 0). The parameter Jacobian is then evaluated at the noisy
+        sample, and where it depends on that sample (the pixel spacing against the in-plane
+        position, for instance) it correlates with the residual: an errors-in-variables bias
+        (seed 002's sweeps on a robot cell: the spacing 3 % off where the explicit per-sample
+        model is unbiased). Here each time block's samples get delta* = -Sigma_delta J_d^T
+        Sigma_b^-1 (r - J_d delta_old), the residual and Jacobians are evaluated at
+        T_meas * Exp(delta*), and the constant J_d delta* is subtracted so that the residual
+        still predicts the measurement at delta = 0: the same cost to first order, linearised
+        where the per-sample model would be. ``solve.calibrate`` refreshes it with the frozen
+        whitening until both settle. Rows interpolated for a temporal offset share samples
+        across times, so a problem with any is left uncorrected."""
+        if any(g.interp is not None for g in self.groups) or not self.graph.streams:
+            return
+        n_s = len(self.graph.streams)
+        # which sample of each stream every residual row uses (-1: none)
+        sample_of_row = {i: np.full(self.n_residuals, -1) for i in self.graph.streams}
+        for grp in self.groups:
+            sl = slice(grp.offset, grp.offset + grp.size)
+            m = ROW_DIM[grp.kind]
+            for i, _ in grp.chain:
+                if self.graph.edge(i).kind == "stream":
+                    sample_of_row[i][sl] = np.repeat(grp.samples[i][grp.uidx], m)
+        old_delta = self.stream_delta or {}
+
+        def stacked(delta):  # (M, 6 n_s): each row's samples' deltas
+            D = np.zeros((self.n_residuals, POSE_DOF * n_s))
+            for i, c in self.stream_col.items():
+                if i in delta:
+                    rows = sample_of_row[i] >= 0
+                    D[rows, c:c + POSE_DOF] = delta[i][sample_of_row[i][rows]]
+            return D
+
+        self.stream_offset = None
+        self.freeze_whitening(None)
+        r, J, Jd, _ = self.evaluate(values, want_parameters=False)
+        y = r - np.einsum("ij,ij->i", Jd, stacked(old_delta))  # linear prediction at delta = 0
+        new_delta = {i: np.zeros((len(self.graph.edge(i).stream.t), POSE_DOF))
+                     for i in self.graph.streams}
+        for d, L in self._block_factors(Jd):
+            idx = self.blocks[d]
+            z = np.linalg.solve(np.swapaxes(L, 1, 2), np.linalg.solve(L, y[idx][..., None]))
+            delta_b = -self.sigma_delta_sq * np.einsum("bkj,bk->bj", Jd[idx], z[..., 0])
+            for i, c in self.stream_col.items():
+                smp = sample_of_row[i][idx].max(axis=1)  # the block's sample of stream i
+                has = smp >= 0
+                new_delta[i][smp[has]] = delta_b[has, c:c + POSE_DOF]
+        self.stream_delta = new_delta
+        r2, J2, Jd2, _ = self.evaluate(values, want_parameters=False)
+        self.stream_offset = np.einsum("ij,ij->i", Jd2, stacked(new_delta))
 
     def _block_factors(self, Jd):
         """(block size, L (nb, d, d)) with L L^T = Sigma_b, robust weights included."""

@@ -83,7 +83,11 @@ def calibrate(dataset, *, robust: str = "trim") -> Solution:
             w = robust_kernels_weights(z, m, kernel)
             change = float(np.max(np.abs(w - problem.weights))) if len(w) else 0.0
             problem.weights = w
-            # the noise blocks' whitening is held fixed too (see Problem.freeze_whitening)
+            # the stream samples at their posterior and the noise blocks' whitening are held
+            # fixed too (Problem.correct_streams, Problem.freeze_whitening)
+            if lm_error is not None or kernel != stages[0]:
+                # not at the closed-form start: its misfit is no evidence about the samples
+                problem.correct_streams(est)
             problem.freeze_whitening(est)
             settled = lm_error is not None and abs(graph.error(values) - lm_error) <= \
                 WHITENING_TOL * max(lm_error, 1.0)
