@@ -186,12 +186,23 @@ def test_dt_recovered_and_its_sigma_honest(tmp_path):
         assert lo < np.mean(nees[key]) < hi, (key, np.mean(nees[key]), lo, hi)
 
 
-def test_without_time_offset_the_interpolated_path_changes_nothing(tmp_path):
+def test_without_time_offset_the_interpolated_path_changes_nothing(tmp_path, monkeypatch):
     """The same-clock Z-phantom scan solved as it is, and with ``time_offset: 0`` declared
     (known): every stream is then interpolated at alpha = 0, i.e. at its own samples, and the
-    whole result must be the same."""
+    whole result must be the same. Interpolated problems keep their stream samples where they
+    were measured (Problem.correct_streams leaves them), so the exact path is compared without
+    that correction too; with it, the well-conditioned scan moves by a small part of a sigma."""
     d = simulate("zphantom_tracked", tmp_path / "plain", seed=2)
+    corrected = calibrate(d)
+    from factorcal.engine import Problem
+    monkeypatch.setattr(Problem, "correct_streams", lambda self, values: None)
     plain = calibrate(d)
+    name = "T_probe_marker_image"
+    import gtsam
+    shift = gtsam.Pose3.Logmap(gtsam.Pose3(gtsam.Rot3(plain.values[name][0]),
+                                           plain.values[name][1]).between(
+        gtsam.Pose3(gtsam.Rot3(corrected.values[name][0]), corrected.values[name][1])))
+    assert np.all(np.abs(shift) < 0.2 * np.sqrt(np.diag(plain.covariance[name]))), shift
     d0 = tmp_path / "zero"
     shutil.copytree(d, d0)
     _edit_sensor(d0, time_offset=0.0)
