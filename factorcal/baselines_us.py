@@ -387,12 +387,30 @@ def tracker_robot_opencv(ds, method: str) -> dict:
                                                      np.asarray(t_mf).reshape(3)))}
 
 
+def sphere_centre_as_point(ds) -> dict:
+    """Seed 002's sphere method: each circle's centre taken for the sphere centre (a US point
+    of an unknown point, the radius ignored), solved by the same engine: the factor is the only
+    difference from the joint solve."""
+    from factorcal.datasets.rigs import sphere_centre_as_point as convert
+
+    from .solve import calibrate
+
+    with tempfile.TemporaryDirectory() as tmp:
+        sol = calibrate(convert(ds.path, Path(tmp) / "as_point"))
+    out = {}
+    for name, v in sol.problem.variables.items():
+        if v.kind == "pose":
+            out[name] = to_matrix(*sol.values[name])
+    return out
+
+
 BASELINES = {
     "zphantom_tracked": {
         "seed 002 similar triangles": zphantom_similar_triangles,
         "PLUS LSQR": zphantom_plus_lsqr,
     },
     "bxp": {"seed 004 gradient descent": bxp_gradient_descent},
+    "sphere_tracked": {"seed 002 circle centre as the sphere centre": sphere_centre_as_point},
     "dual_robot": {"seed 003 sequential (Tsai)": dual_robot_sequential},
     "handeye": {name: partial(_hand_eye, method=name)
                 for name in (*HAND_EYE_METHODS, *ROBOT_WORLD_METHODS)},
