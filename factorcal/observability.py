@@ -177,12 +177,26 @@ def stream_motion_causes(problem) -> list[str]:
     return out
 
 
+#: Rows per product in gram(): OpenBLAS multiplies a tall, narrow A^T A (74,100 x 41) about
+#: 300x slower in one call (1.5 s) than in blocks of a few thousand rows (5 ms), measured here.
+GRAM_CHUNK_ROWS = 4096
+
+
+def gram(A: np.ndarray) -> np.ndarray:
+    """A^T A of a tall matrix, summed over row blocks (see GRAM_CHUNK_ROWS)."""
+    out = np.zeros((A.shape[1], A.shape[1]))
+    for i in range(0, len(A), GRAM_CHUNK_ROWS):
+        blk = A[i:i + GRAM_CHUNK_ROWS]
+        out += blk.T @ blk
+    return out
+
+
 def analyse(problem, values: dict) -> list[Finding]:
     """Weak and unobservable directions at ``values``, weakest first."""
     r, J, Jd, _ = problem.evaluate(values)
     _, Jw = problem.whiten(r, J, Jd)
     D = _scales(problem, values)
-    Hn = (Jw * D).T @ (Jw * D)
+    Hn = D[:, None] * gram(Jw) * D[None, :]
     lam, V = np.linalg.eigh(Hn)
     lam_max = max(float(lam[-1]), 1e-300)
     sigma = 1.0 / np.sqrt(np.maximum(lam, lam_max * 1e-300))
