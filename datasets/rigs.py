@@ -597,6 +597,8 @@ RIGS = {
     "dual_robot": rig_dual_robot,
     "tracker_robot": rig_tracker_robot,
     "pointer_touch": rig_pointer_touch,
+    "dual_robot_depth": lambda rng, seed, **kw: __import__(
+        "factorcal.datasets.depth", fromlist=["rig"]).rig_dual_robot_depth(rng, seed, **kw),
 }
 
 

@@ -6,6 +6,14 @@ boundary, so that nothing downstream ever sees the dataset's ``length_unit``. An
 raises :class:`factorcal.errors.InputError` naming the file (relative to the dataset directory),
 the field (a YAML path such as ``transforms[2].sigma.translation``, or ``line 7, column qw`` for
 a CSV, with 1-based file lines and the header on line 1) and what was expected.
+
+Pose-stream noise is either one ``sigma`` per stream in dataset.yaml (diagonal, the same for
+every sample) or a full 6x6 covariance per sample in the stream's CSV: the 21 columns
+``c00, c01, ..., c05, c11, ..., c55`` (upper triangle, row-major; see ``COV_COLUMNS``) of the
+covariance of ``delta`` in ``T_measured = T_true * Exp(delta)``, GTSAM order (rotation rad,
+translation length_unit), e.g. a point-cloud registration with the information matrix it gives::
+
+    t,x,y,z,qw,qx,qy,qz,c00,c01,c02,c03,c04,c05,c11,c12,...,c55
 """
 
 from __future__ import annotations
@@ -32,6 +40,7 @@ __all__ = [
     "M_DATASET_MAX_EXTENT",
     "ROT_ORTHO_TOL",
     "UNIT_SCALE",
+    "COV_COLUMNS",
     "Stream",
     "Edge",
     "Sensor",
@@ -58,6 +67,19 @@ MM_DATASET_MIN_EXTENT = 5.0
 M_DATASET_MAX_EXTENT = 50.0
 DEFAULT_SIGMA_ELEVATION_M = 1e-3  # 1 mm beam thickness, whatever the dataset's unit
 DEFAULT_POINT_PAIR_SIGMA_M = 1e-4  # 0.1 mm
+#: Per-sample covariance of a pose stream (e.g. a point-cloud registration with the information
+#: matrix it gives): the CSV carries the 21 upper-triangle entries ``c<i><j>`` (0 <= i <= j <= 5)
+#: of the 6x6 covariance of ``delta`` in ``T_measured = T_true * Exp(delta)`` (right
+#: perturbation, GTSAM order: indices 0-2 rotation in rad, 3-5 translation in the dataset's
+#: length_unit; so c00 is rad^2, c03 rad*length_unit, c33 length_unit^2). The 15 lower entries
+#: ``c<i><j>`` (i > j) may be given too (all of them); they must then equal the upper ones.
+#: Each matrix must be positive definite. Such a stream takes no ``sigma`` in dataset.yaml.
+COV_COLUMNS = tuple(f"c{i}{j}" for i in range(6) for j in range(i, 6))
+COV_LOWER_COLUMNS = tuple(f"c{i}{j}" for i in range(6) for j in range(i))
+#: Lower entries must match the upper ones within this fraction of the largest |entry|.
+COV_SYMMETRY_TOL = 1e-9
+#: Positive definite: the smallest eigenvalue of the correlation matrix (unit-free) above this.
+COV_MIN_CORRELATION_EIGENVALUE = 1e-12
 
 # sensor kind, target kind -> observation kind
 _PAIRS = {
@@ -99,6 +121,9 @@ class Stream:
     p: np.ndarray  # (N, 3) translations, metres
     sigma_rotation: float  # rad, std of the rotation part of delta in T_meas = T_true * Exp(delta)
     sigma_translation: float  # m
+    #: (N, 6, 6) per-sample covariance of delta (GTSAM order: rotation rad, translation m), SI;
+    #: None when the stream's noise is the diagonal ``sigma`` above (see ``COV_COLUMNS``)
+    cov: np.ndarray | None = None
 
 
 @dataclass
@@ -509,7 +534,8 @@ def _read_table(root: Path, rel: str, ref_ctx: _Ctx, ref_field: str) -> _Table:
     return _Table(rel, header, rows, lines)
 
 
-def _load_stream(root: Path, ctx: _Ctx, rel: str, ref_field: str, sig_rot: float, sig_tr: float) -> Stream:
+def _load_stream(root: Path, ctx: _Ctx, rel: str, ref_field: str, sig_rot: float, sig_tr: float,
+                 has_sigma: bool = False) -> Stream:
     tab = _read_table(root, rel, ctx, ref_field)
     cols = {c: tab.floats(c) for c in ("t", "x", "y", "z", "qw", "qx", "qy", "qz")}
     q = np.stack([cols["qw"], cols["qx"], cols["qy"], cols["qz"]], axis=1)
@@ -530,8 +556,55 @@ def _load_stream(root: Path, ctx: _Ctx, rel: str, ref_field: str, sig_rot: float
         a, b = sorted((tab.lines[order[same[0]]], tab.lines[order[same[0] + 1]]))
         raise InputError(rel, f"line {b}, column t", f"a timestamp not already used (line {a} has it)",
                          _Shown(repr(float(t[same[0]]))))
+    cov = _stream_covariance(tab, ctx, ref_field, has_sigma)
     return Stream(file=rel, t=t, R=quat_wxyz_to_matrix(q[order]), p=p[order],
-                  sigma_rotation=sig_rot, sigma_translation=sig_tr)
+                  sigma_rotation=sig_rot, sigma_translation=sig_tr,
+                  cov=None if cov is None else cov[order])
+
+
+def _stream_covariance(tab: _Table, ctx: _Ctx, ref_field: str, has_sigma: bool):
+    """The per-sample covariance columns of a stream (``COV_COLUMNS``), SI, or None if the
+    CSV has none. Refuses a partial set, a ``sigma`` next to them, asymmetric lower entries and
+    matrices that are not positive definite."""
+    present = [c for c in COV_COLUMNS + COV_LOWER_COLUMNS if c in tab.index]
+    if not present:
+        return None
+    if has_sigma:
+        raise ctx.err(ref_field.rsplit(".", 1)[0] + ".sigma",
+                      f"no sigma on a stream whose CSV ({tab.file}) carries the covariance "
+                      "columns c00..c55 (they give its noise)")
+    n = len(tab.rows)
+    C = np.empty((n, 6, 6))
+    for c in COV_COLUMNS:  # a missing one is named by column_index
+        i, j = int(c[1]), int(c[2])
+        C[:, i, j] = C[:, j, i] = tab.floats(c)
+    if any(c in tab.index for c in COV_LOWER_COLUMNS):
+        big = np.max(np.abs(C), axis=(1, 2))
+        for c in COV_LOWER_COLUMNS:
+            i, j = int(c[1]), int(c[2])
+            low = tab.floats(c)
+            off = np.abs(low - C[:, i, j]) > COV_SYMMETRY_TOL * big
+            if off.any():
+                k = int(np.argmax(off))
+                raise InputError(tab.file, f"line {tab.lines[k]}, column {c}",
+                                 f"a symmetric covariance ({c} = c{j}{i})",
+                                 _Shown(f"{c} = {low[k]!r}, c{j}{i} = {C[k, i, j]!r}"))
+    d = np.einsum("nii->ni", C)
+    if (d <= 0).any():
+        k, i = np.argwhere(d <= 0)[0]
+        raise InputError(tab.file, f"line {tab.lines[k]}, column c{i}{i}",
+                         "a positive variance (a positive definite covariance)",
+                         _Shown(f"c{i}{i} = {d[k, i]!r}"))
+    s = 1.0 / np.sqrt(d)
+    lam = np.linalg.eigvalsh(C * s[:, :, None] * s[:, None, :])[:, 0]
+    bad = lam <= COV_MIN_CORRELATION_EIGENVALUE
+    if bad.any():
+        k = int(np.argmax(bad))
+        raise InputError(tab.file, f"line {tab.lines[k]}, columns c00..c55",
+                         "a positive definite 6x6 covariance",
+                         _Shown(f"a matrix whose correlation matrix has eigenvalue {lam[k]:.3g}"))
+    S = np.array([1.0] * 3 + [ctx.scale] * 3)  # translation rows/columns to metres
+    return C * S[:, None] * S[None, :]
 
 
 # --------------------------------------------------------------------------------------------
@@ -624,7 +697,8 @@ def _transforms(ctx: _Ctx, root: Path, v) -> list[Edge]:
                 if "rotation_deg" in s:
                     sig_rot = math.radians(ctx.number(s["rotation_deg"], f"{sp}.rotation_deg",
                                                       nonneg=True))
-            stream = _load_stream(root, ctx, rel, f"{path}.stream", sig_rot, sig_tr)
+            stream = _load_stream(root, ctx, rel, f"{path}.stream", sig_rot, sig_tr,
+                                  "sigma" in item)
             edges.append(Edge(i, parent, child, "stream", stream=stream))
         elif kind == "unknown":
             if item["unknown"] is not True and item["unknown"] != "per_sample":

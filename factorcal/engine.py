@@ -12,7 +12,9 @@ Stream noise
     residuals at one time ``t`` form a block whose covariance is
     ``Sigma_b = diag(sigma_meas^2) + J_delta Sigma_delta J_delta^T`` (``J_delta`` the Jacobian of
     the block's residuals w.r.t. every stream sample at ``t``), re-evaluated at every
-    linearisation, and the block is whitened by its Cholesky factor. This equals the Schur
+    linearisation, and the block is whitened by its Cholesky factor. A stream whose CSV carries
+    a full covariance per sample (``Stream.cov``, e.g. an ICP registration) enters
+    ``Sigma_delta`` with that sample's 6x6 block instead of ``diag(sigma^2)``. This equals the Schur
     complement of per-sample pose variables with priors, so the marginal covariances include the
     robot's and the tracker's noise, at the cost of one batched factor (GTSAM_NOTES: batched
     numpy factors are ~45x faster than one CustomFactor per measurement).
@@ -228,7 +230,8 @@ class Problem:
             t = times[np.sort(np.concatenate(parts))]
             grp = Group.build("loop", cycle, t, g, label="loop/" + g.name(cycle[0][0]))
             sigma = [g.edge(i).stream for i in grp.samples]
-            if all(s.sigma_rotation == 0 and s.sigma_translation == 0 for s in sigma):
+            if all(s.sigma_rotation == 0 and s.sigma_translation == 0 and s.cov is None
+                   for s in sigma):
                 raise InputError(
                     "dataset.yaml",
                     f"transforms[{cycle[0][0]}].sigma",
@@ -278,6 +281,12 @@ class Problem:
             st = self.graph.edge(i).stream
             diag += [st.sigma_rotation**2] * 3 + [st.sigma_translation**2] * 3
         self.sigma_delta_sq = np.asarray(diag)
+        # Streams with a full covariance per sample (their diag entries above are 0): the
+        # sample of each residual's time, -1 where the stream has none (its Jd columns are 0).
+        self.cov_streams = [i for i in self.graph.streams
+                            if self.graph.edge(i).stream.cov is not None]
+        residual_time = np.concatenate(block_time)
+        self.cov_sample = {i: self.graph.sample_index(i, residual_time) for i in self.cov_streams}
         self.var_cols = {}
         col = 0
         for v in self.variables.values():
@@ -422,8 +431,7 @@ class Problem:
         Jw = np.empty_like(J)
         var = self.sigma_meas**2
         for d, idx in self.blocks.items():
-            Jdb = Jd[idx]  # (nb, d, S6)
-            S = (Jdb * self.sigma_delta_sq) @ np.swapaxes(Jdb, 1, 2)  # J Sigma J^T
+            S = self._delta_cov(Jd[idx], idx)  # J Sigma J^T
             S[:, np.arange(d), np.arange(d)] += var[idx]
             diag = S[:, np.arange(d), np.arange(d)]
             S[:, np.arange(d), np.arange(d)] = diag / np.maximum(self.weights[idx], MIN_WEIGHT)
@@ -451,8 +459,7 @@ class Problem:
             by_size.setdefault(len(idx), []).append(idx)
         for d, lists in by_size.items():
             idx = np.stack(lists)
-            Jdb = Jd[idx]
-            S = (Jdb * self.sigma_delta_sq) @ np.swapaxes(Jdb, 1, 2)  # J Sigma J^T
+            S = self._delta_cov(Jd[idx], idx)  # J Sigma J^T
             S[:, np.arange(d), np.arange(d)] += var[idx]
             x = np.linalg.solve(_cholesky(S), r[idx][..., None])[..., 0]
             total += float(np.sum(x**2))
@@ -462,7 +469,28 @@ class Problem:
         """Marginal std of each raw residual (measurement and stream noise), for reporting."""
         r, J, Jd, _ = self.evaluate(values)
         var = self.sigma_meas**2 + np.einsum("ik,k,ik->i", Jd, self.sigma_delta_sq, Jd)
+        if self.cov_streams:
+            idx = np.arange(len(r))[:, None]
+            var += self._delta_cov(Jd[idx], idx, diag=False)[:, 0, 0]
         return r, np.sqrt(var)
+
+    def _delta_cov(self, Jdb, idx, diag: bool = True):
+        """``J_delta Sigma_delta J_delta^T`` per noise block: Jdb (nb, d, 6 * n_streams) the
+        blocks' stream-noise Jacobians, idx (nb, d) their residual indices (a block's residuals
+        share one time). Diagonal streams by their sigma (``diag``), full-covariance streams
+        by the 6x6 covariance of their sample at the block's time."""
+        if diag:
+            S = (Jdb * self.sigma_delta_sq) @ np.swapaxes(Jdb, 1, 2)
+        else:
+            S = np.zeros(Jdb.shape[:2] + (Jdb.shape[1],))
+        for i in self.cov_streams:
+            k = self.cov_sample[i][idx[:, 0]]
+            on = np.flatnonzero(k >= 0)
+            if on.size:
+                c = self.stream_col[i]
+                Jc = Jdb[on, :, c : c + POSE_DOF]
+                S[on] += Jc @ self.graph.edge(i).stream.cov[k[on]] @ np.swapaxes(Jc, 1, 2)
+        return S
 
 
 def _cholesky(S):
