@@ -47,6 +47,9 @@ DEPTH_FOCAL_PX = 140.0
 DEPTH_SIGMA_1M = 3e-3
 #: Share of pixels without a depth return.
 DEPTH_DROPOUT = 0.05
+#: How far (1 sigma) the bases sit from the nominal layout the ICP chain starts from.
+LAYOUT_DEG = 1.0
+LAYOUT_M = 0.01
 #: The scene centre the cameras look at, base-1 frame (metres).
 SCENE_CENTRE = np.array([0.6, 0.0, 0.05])
 
@@ -91,10 +94,11 @@ def scene_mesh(rng=None) -> o3d.geometry.TriangleMesh:
         return s
 
     cx, cy = SCENE_CENTRE[:2]
-    place(box(0.12, 0.08, 0.10), (cx - 0.12, cy + 0.12), 0.0, 30.0)
-    place(box(0.06, 0.16, 0.05), (cx + 0.12, cy - 0.12), 0.0, -20.0)
-    place(cylinder(0.04, 0.15), (cx + 0.05, cy + 0.16), 0.0)
-    place(cylinder(0.025, 0.08), (cx - 0.15, cy - 0.20), 0.0)
+    place(box(0.12, 0.08, 0.22), (cx - 0.12, cy + 0.12), 0.0, 30.0)
+    place(box(0.06, 0.16, 0.12), (cx + 0.12, cy - 0.12), 0.0, -20.0)
+    place(box(0.20, 0.05, 0.08), (cx + 0.02, cy + 0.28), 0.0, 5.0)
+    place(cylinder(0.04, 0.25), (cx + 0.05, cy + 0.12), 0.0)
+    place(cylinder(0.025, 0.15), (cx - 0.15, cy - 0.20), 0.0)
     place(sphere(0.05), (cx - 0.05, cy - 0.08), 0.0)
     place(sphere(0.035), (cx + 0.18, cy + 0.04), 0.0)
     mesh = parts[0]
@@ -194,11 +198,12 @@ def rig_dual_robot_depth(rng, seed, n=8, depth_sigma_1m=DEPTH_SIGMA_1M,
     """Seed 003's depth-only base registration (see the module docstring).
 
     ``layout_start``: the ICP chain starts from the nominal layout (1.2 m, facing each other;
-    the truth is ~2 cm / 5 deg off it); False: from FPFH + RANSAC global matches (slow, several
-    seconds a pair)."""
+    the truth is ``LAYOUT_M`` / ``LAYOUT_DEG`` off it, 1 sigma); False: from FPFH + RANSAC
+    global matches (slow, several seconds a pair, and often wrong between opposite views)."""
     w = RigWriter("dual_robot_depth" + ("_mixed" if mixed else ""), seed, rng)
-    R_b1b2 = Rotation.from_euler("z", 180 + rng.normal() * 5, degrees=True).as_matrix()
-    p_b1b2 = np.array([1.2, 0.0, 0.0]) + rng.normal(size=3) * 0.02
+    # set up to the layout (1.2 m apart, facing each other) with a tape measure: ~1 cm, 1 deg
+    R_b1b2 = Rotation.from_euler("z", 180 + rng.normal() * LAYOUT_DEG, degrees=True).as_matrix()
+    p_b1b2 = np.array([1.2, 0.0, 0.0]) + rng.normal(size=3) * LAYOUT_M
     w.unknown("base1", "base2", R_b1b2, p_b1b2)
     R_b2b1, p_b2b1 = inverse(R_b1b2, p_b1b2)
     hand = [_hand_camera(rng), _hand_camera(rng)]  # T_flange_camera of each robot

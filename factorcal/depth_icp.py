@@ -74,9 +74,10 @@ FPFH_MAX_NN = 100
 RANSAC_DISTANCE_VOXELS = 1.5
 RANSAC_ITERATIONS = 100000
 RANSAC_CONFIDENCE = 0.999
-#: ICP: a coarse pass with a wide correspondence gate, then the fine pass whose correspondences
-#: give the covariance (a gate of a few voxels keeps the parts one camera alone sees out).
-ICP_COARSE_GATE_VOXELS = 5.0
+#: ICP: coarse passes (voxel m, or None for the ICP voxel; correspondence gate m) with wide
+#: gates, then the fine pass whose correspondences give the covariance (a gate of one voxel
+#: keeps the parts one camera alone sees out).
+ICP_COARSE_STAGES = ((0.025, 0.10), (0.012, 0.04), (None, 0.02))
 ICP_FINE_GATE_VOXELS = 1.0
 ICP_MAX_ITERATIONS = 30
 #: Correspondences whose normals (both oriented towards their cameras) differ by more than
@@ -134,6 +135,15 @@ def prepare(points: np.ndarray, voxel: float = VOXEL_M) -> o3d.geometry.PointClo
     return pc
 
 
+def prepare_like(cloud, voxel: float):
+    """A coarser copy of a prepared cloud (downsampled, normals re-estimated and oriented)."""
+    d = cloud.voxel_down_sample(voxel)
+    d.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(
+        radius=NORMAL_RADIUS_VOXELS * voxel, max_nn=NORMAL_MAX_NN))
+    d.orient_normals_towards_camera_location(np.zeros(3))
+    return d
+
+
 def global_start(source, target, voxel: float = GLOBAL_VOXEL_M, seed: int = 0) -> np.ndarray:
     """Coarse 4x4 ``T_target_source`` from FPFH features and RANSAC (open3d), no prior; the
     clouds are downsampled again to ``voxel`` (features need a coarser scale than ICP)."""
@@ -141,10 +151,7 @@ def global_start(source, target, voxel: float = GLOBAL_VOXEL_M, seed: int = 0) -
     reg = o3d.pipelines.registration
     down = []
     for pc in (source, target):
-        d = pc.voxel_down_sample(voxel)
-        d.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(
-            radius=NORMAL_RADIUS_VOXELS * voxel, max_nn=NORMAL_MAX_NN))
-        d.orient_normals_towards_camera_location(np.zeros(3))
+        d = prepare_like(pc, voxel)
         f = reg.compute_fpfh_feature(d, o3d.geometry.KDTreeSearchParamHybrid(
             radius=FPFH_RADIUS_VOXELS * voxel, max_nn=FPFH_MAX_NN))
         down.append((d, f))
@@ -161,11 +168,13 @@ def global_start(source, target, voxel: float = GLOBAL_VOXEL_M, seed: int = 0) -
 
 
 def register(points1: np.ndarray, points2: np.ndarray, start: np.ndarray | None = None,
-             voxel: float = VOXEL_M, seed: int = 0) -> Registration:
+             voxel: float = VOXEL_M, seed: int = 0, coarse: bool = True) -> Registration:
     """Register camera 2's cloud onto camera 1's: ``T_camera1_camera2`` and its covariance.
 
     ``points1`` / ``points2``: (N, 3) metres in each camera's frame. ``start``: a 4x4 guess of
     ``T_camera1_camera2`` (e.g. the chain's current estimate), or None for FPFH + RANSAC.
+    ``coarse``: run the coarse ICP passes first (for a start some cm / deg off; from a start
+    within a few mm they can slide the table-top scene into a wrong minimum, so leave them out).
     Raises RegistrationError when the clouds do not overlap enough.
     """
     target, source = prepare(points1, voxel), prepare(points2, voxel)
@@ -177,10 +186,13 @@ def register(points1: np.ndarray, points2: np.ndarray, start: np.ndarray | None 
     crit = reg.ICPConvergenceCriteria(relative_fitness=ICP_RELATIVE_TOL,
                                       relative_rmse=ICP_RELATIVE_TOL,
                                       max_iteration=ICP_MAX_ITERATIONS)
-    coarse = reg.registration_icp(source, target, ICP_COARSE_GATE_VOXELS * voxel, T0, plane, crit)
+    T = T0
+    for v, g in ICP_COARSE_STAGES if coarse or is_global else ():  # coarse to fine: a start some cm / deg off still converges
+        s_v, t_v = (source, target) if v is None else (prepare_like(source, v),
+                                                       prepare_like(target, v))
+        T = np.asarray(reg.registration_icp(s_v, t_v, g, T, plane, crit).transformation)
     gate = ICP_FINE_GATE_VOXELS * voxel
-    T = np.asarray(reg.registration_icp(source, target, gate, coarse.transformation, plane,
-                                        crit).transformation)
+    T = np.asarray(reg.registration_icp(source, target, gate, T, plane, crit).transformation)
     for _ in range(NORMAL_ROUNDS):
         # keep the source points whose match faces the same way: a surface one camera sees and
         # the other does not (a box side) is otherwise pulled onto the nearest other surface
@@ -255,11 +267,13 @@ def register_pairs(points1: list, points2: list, T_base1_camera1: list, T_base2_
 
     ``T_base1_camera1[k]`` / ``T_base2_camera2[k]``: (R, t) of each camera in its robot's base
     at pair k (measured kinematics times the hand-eye). ``start_base1_base2``: a 4x4 guess of
-    ``T_base1_base2`` (e.g. the cell's layout, a few cm / deg off), or None: pairs are then
-    registered from FPFH + RANSAC until two of them agree on ``T_base1_base2``
-    (``CONSENSUS_MM``, ``CONSENSUS_DEG``; a global match between views from opposite sides is
-    often wrong). Every pair then starts at ``T_camera1_base1 * T_base1_base2 *
-    T_base2_camera2``, with the estimate updated by each registered pair. Returns the
+    ``T_base1_base2`` (e.g. the cell's layout, ~1 cm / 1 deg off: ICP's basin is narrow on a
+    table-top scene), or None for FPFH + RANSAC. Pairs are registered from that start until two
+    of them agree on ``T_base1_base2`` (``CONSENSUS_MM``, ``CONSENSUS_DEG``: a global match
+    between views from opposite sides is often wrong, a start at the edge of the basin now
+    and then). Every pair then starts at ``T_camera1_base1 * T_base1_base2 *
+    T_base2_camera2`` (fine ICP only), with the estimate updated by each registered pair; a
+    pair whose result disagrees with the estimate (a wrong minimum) is left out. Returns the
     registrations (None for a pair that failed) and the final ``T_base1_base2`` as a 4x4 (the
     pairs' simple average; the factor graph does the real estimate).
     """
@@ -273,37 +287,40 @@ def register_pairs(points1: list, points2: list, T_base1_camera1: list, T_base2_
         (Ra, ta), (Rb, tb) = T_base1_camera1[k], T_base2_camera2[k]
         return compose(*compose(Ra, ta, res.R, res.t), *inverse(Rb, tb))
 
-    estimate = None if start_base1_base2 is None else (
-        np.asarray(start_base1_base2)[:3, :3], np.asarray(start_base1_base2)[:3, 3])
-    done: set = set()
-    if estimate is None:
-        candidates = []
-        for k in tqdm(range(n), desc="depth: global match", disable=quiet):
-            try:
-                res = register(points1[k], points2[k], None, voxel, seed=k)
-            except RegistrationError:
-                continue
-            Rk, tk = base_pose(k, res)
-            for j, (Rj, tj) in candidates:
-                if (np.linalg.norm(tk - tj) < CONSENSUS_MM * 1e-3 and np.degrees(
-                        Rotation.from_matrix(Rj.T @ Rk).magnitude()) < CONSENSUS_DEG):
-                    estimate = (Rk, tk)
-                    break
-            candidates.append((k, (Rk, tk)))
-            if estimate is not None:
+    estimate = None
+    candidates = []
+    for k in tqdm(range(n), desc="depth: first match", disable=quiet):
+        start = None
+        if start_base1_base2 is not None:
+            (Ra, ta), (Rb, tb) = T_base1_camera1[k], T_base2_camera2[k]
+            R0, t0 = np.asarray(start_base1_base2)[:3, :3], np.asarray(start_base1_base2)[:3, 3]
+            start = to_matrix(*compose(*inverse(Ra, ta), *compose(R0, t0, Rb, tb)))
+        try:
+            res = register(points1[k], points2[k], start, voxel, seed=k)
+        except RegistrationError:
+            continue
+        Rk, tk = base_pose(k, res)
+        for Rj, tj in candidates:
+            if _agree(Rk, tk, Rj, tj):
+                estimate = (Rk, tk)
                 break
-        if estimate is None:
-            raise RegistrationError("no two pairs of depth views agree on a global match")
+        candidates.append((Rk, tk))
+        if estimate is not None:
+            break
+    if estimate is None:
+        raise RegistrationError("no two pairs of depth views agree on T_base1_base2")
     R_all, t_all = [], []
     for k in tqdm(range(n), desc="depth ICP", disable=quiet):
         (Ra, ta), (Rb, tb) = T_base1_camera1[k], T_base2_camera2[k]
         start = to_matrix(*compose(*inverse(Ra, ta), *compose(*estimate, Rb, tb)))
         try:
-            res = register(points1[k], points2[k], start, voxel, seed=k)
+            res = register(points1[k], points2[k], start, voxel, seed=k, coarse=False)
         except RegistrationError:
             continue
-        out[k] = res
         Rk, tk = base_pose(k, res)
+        if not _agree(Rk, tk, *estimate):  # a wrong minimum: the pair is left out
+            continue
+        out[k] = res
         R_all.append(Rk)
         t_all.append(tk)
         estimate = (Rotation.from_matrix(np.stack(R_all)).mean().as_matrix(),
@@ -311,6 +328,14 @@ def register_pairs(points1: list, points2: list, T_base1_camera1: list, T_base2_
     if not R_all:
         raise RegistrationError("no pair of depth views registered")
     return out, to_matrix(*estimate)
+
+
+def _agree(Ra, ta, Rb, tb) -> bool:
+    """Two estimates of T_base1_base2 within CONSENSUS_MM and CONSENSUS_DEG."""
+    from scipy.spatial.transform import Rotation
+
+    return bool(np.linalg.norm(ta - tb) < CONSENSUS_MM * 1e-3 and np.degrees(
+        Rotation.from_matrix(Rb.T @ Ra).magnitude()) < CONSENSUS_DEG)
 
 
 def pose_error(R_est, t_est, R_true, t_true) -> np.ndarray:
