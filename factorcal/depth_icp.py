@@ -37,13 +37,15 @@ Covariance
     noise is small, so the RMSE underestimates the noise (by ~15 % in std here); the RMSE is a
     floor (it also holds what sampling and curvature add).
 
-    Measured (tests/test_depth.py, 12 noise draws per scene, 3 mm at 1 m): the mean NEES / 6 of
-    the ICP errors is 1.0-1.4 with this covariance, 1.3-2.0 with ``(var_s + var_t) H^-1`` (shared
-    target points ignored), and
-    20-100 with open3d's point-to-point information scaled by ``inlier_rmse^2 / 3``: that matrix
-    also counts the directions in which a surface slides along itself as measured, so it is
-    far too optimistic for a covariance (it was made to weight pose-graph edges). It is kept as
-    ``covariance_open3d`` for comparison; the factor uses ``covariance``.
+    Measured (12 noise draws per scene, depth noise 3 mm at 1 m growing with z^2, 5 % dropouts;
+    tests/test_depth.py runs one scene): the mean NEES / 6 of the ICP errors is 0.7-1.4 over
+    scenes with this covariance, 0.8-1.7 with ``(var_s + var_t) H^-1`` (shared target points
+    ignored), and 15-120 with open3d's point-to-point information scaled by
+    ``inlier_rmse^2 / 3``: that matrix also counts the directions in which a surface slides
+    along itself as measured, so it is far too optimistic for a covariance (it was made to
+    weight pose-graph edges). It is kept as ``covariance_open3d`` for comparison; the factor
+    uses ``covariance``. At 6 mm at 1 m the covariance is optimistic (NEES / 6 1.1-3.0): the
+    nearest-neighbour matching of noisy clouds adds scatter that the first-order model lacks.
 
     Conversion to the engine's convention (``T_meas = T_true * Exp(delta)``, right
     perturbation, GTSAM order): ``Exp(xi) T = T Exp(Ad(T^-1) xi)``, so
@@ -79,6 +81,9 @@ RANSAC_CONFIDENCE = 0.999
 #: keeps the parts one camera alone sees out).
 ICP_COARSE_STAGES = ((0.025, 0.10), (0.012, 0.04), (None, 0.02))
 ICP_FINE_GATE_VOXELS = 1.0
+FINE_GATE_SIGMAS = 3.0
+#: Surface noise: points beyond this many robust sigmas of their local plane are left out.
+SURFACE_NOISE_CUT = 4.0
 ICP_MAX_ITERATIONS = 30
 #: Correspondences whose normals (both oriented towards their cameras) differ by more than
 #: this are dropped, then ICP is run again, NORMAL_ROUNDS times.
@@ -191,7 +196,10 @@ def register(points1: np.ndarray, points2: np.ndarray, start: np.ndarray | None 
         s_v, t_v = (source, target) if v is None else (prepare_like(source, v),
                                                        prepare_like(target, v))
         T = np.asarray(reg.registration_icp(s_v, t_v, g, T, plane, crit).transformation)
-    gate = ICP_FINE_GATE_VOXELS * voxel
+    # the fine gate: one voxel, or wider when the noise is (a tight gate trims the residuals'
+    # distribution, which the covariance below does not model)
+    var_s, var_t = surface_noise(source) ** 2, surface_noise(target) ** 2
+    gate = max(ICP_FINE_GATE_VOXELS * voxel, FINE_GATE_SIGMAS * np.sqrt(var_s + var_t))
     T = np.asarray(reg.registration_icp(source, target, gate, T, plane, crit).transformation)
     for _ in range(NORMAL_ROUNDS):
         # keep the source points whose match faces the same way: a surface one camera sees and
@@ -223,7 +231,6 @@ def register(points1: np.ndarray, points2: np.ndarray, start: np.ndarray | None 
     # clouds' own noise along their normals (the residuals' RMSE is lower: each source point
     # takes the nearest target point, which favours small residuals); never below the RMSE,
     # which also holds what sampling and curvature add.
-    var_s, var_t = surface_noise(source) ** 2, surface_noise(target) ** 2
     scale = max(1.0, sigma2_rmse / max(var_s + var_t, 1e-300))
     var_s, var_t = var_s * scale, var_t * scale
     G = np.zeros((len(target.points), POSE_DOF))
@@ -245,15 +252,19 @@ def register(points1: np.ndarray, points2: np.ndarray, start: np.ndarray | None 
 
 
 def surface_noise(cloud, k: int = 12) -> float:
-    """Robust std of a cloud's points along their normals, from the plane of their k nearest
-    neighbours: ``e_i = n_i . (q_i - mean of its neighbours)``, std = 1.4826 median |e| times
-    sqrt(k / (k + 1)) (the neighbours' mean has noise sigma^2 / k)."""
+    """Std of a cloud's points along their normals, from the plane of their k nearest
+    neighbours: ``e_i = n_i . (q_i - mean of its neighbours) * sqrt(k / (k + 1))`` (the
+    neighbours' mean has noise sigma^2 / k); RMS of the e_i within ``SURFACE_NOISE_CUT`` robust
+    sigmas (1.4826 median |e|)."""
     from scipy.spatial import cKDTree
 
     q, n = np.asarray(cloud.points), np.asarray(cloud.normals)
     _, idx = cKDTree(q).query(q, k + 1)
-    e = np.einsum("ij,ij->i", n, q - q[idx[:, 1:]].mean(axis=1))
-    return float(1.4826 * np.median(np.abs(e)) * np.sqrt(k / (k + 1)))
+    e = np.einsum("ij,ij->i", n, q - q[idx[:, 1:]].mean(axis=1)) * np.sqrt(k / (k + 1))
+    # the RMS (least squares needs the second moment: noise that grows with depth has heavier
+    # tails than its median says) of the points within 4 robust sigmas (edges, corners left out)
+    robust = 1.4826 * np.median(np.abs(e))
+    return float(np.sqrt(np.mean(e[np.abs(e) <= SURFACE_NOISE_CUT * robust] ** 2)))
 
 
 def _sym(C):

@@ -21,11 +21,11 @@ from factorcal.solve import calibrate
 MC_DRAWS = 12
 #: Mean NEES / 6 of the ICP errors. For an exact covariance, 6 * MC_DRAWS = 72 degrees of
 #: freedom put it in [0.55, 1.60] with probability 0.999; the registration of noise-free
-#: clouds is itself off by ~0.3-0.8 sigma per axis (sampling of the two views, faceted mesh;
-#: measured), which adds up to ~0.4: upper bound 2.0.
+#: clouds is itself off by ~0.3-1 sigma per axis (the two views sample the surfaces at
+#: different points; measured), which adds up to ~0.4: upper bound 2.0.
 NEES_BAND = (0.55, 2.0)
 #: open3d's point-to-point information (scaled by inlier_rmse^2 / 3) is far too optimistic for
-#: a point-to-plane registration: its mean NEES / 6 measured 20-100.
+#: a point-to-plane registration: its mean NEES / 6 measured 15-120.
 OPEN3D_NEES_ABOVE = 5.0
 #: Recovered T_base1_base2 within this many of its reported sigma, per component.
 RIG_SIGMAS = 4.0
