@@ -148,3 +148,20 @@ def test_dual_robot_depth_recovers_base(tmp_path):
     st = next(x.stream for x in sol.problem.ds.edges if x.kind == "stream" and x.stream.cov
               is not None)
     assert st.cov.shape == (5, 6, 6) and np.abs(st.cov[:, 0, 1:]).max() > 0
+
+
+def test_mixed_cell_board_tips_and_depth_in_one_graph(tmp_path):
+    """Board views (hand-eyes and board pose unknown), touching tips and depth pairs: every
+    unknown recovered within RIG_SIGMAS of its reported sigma, with no fit warning."""
+    ds = simulate("dual_robot_depth", tmp_path / "m", seed=1, n=4, mixed=True, n_board=8,
+                  n_touch=10)
+    truth = yaml.safe_load((ds / "truth.yaml").read_text())
+    sol = calibrate(ds)
+    assert set(truth["transforms"]) == {"T_base1_base2", "T_base1_board", "T_flange1_camera1",
+                                        "T_flange2_camera2"}
+    for name, doc in truth["transforms"].items():
+        M = np.array(doc["matrix"])
+        e = depth_icp.pose_error(*sol.values[name], M[:3, :3], M[:3, 3] * 1e-3)
+        sigma = np.sqrt(np.diag(sol.covariance[name]))
+        assert np.all(np.abs(e) < RIG_SIGMAS * sigma), f"{name}: {e / sigma}"
+    assert not sol.warnings
