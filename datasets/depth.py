@@ -1,10 +1,12 @@
 """Synthetic depth cameras (open3d ray casting) and seed 003's depth-only dual-robot rig.
 
 Scene
-    A table (0.8 x 0.8 m top at z = 0 of base 1) between the two robots with boxes, cylinders
-    and spheres on it, built from open3d primitives (:func:`scene_mesh`). Spheres and cylinders
-    are seen from both robots' sides, so the two cameras share curved surfaces that fix every
-    direction of the registration, not only the table plane.
+    A table (0.8 x 0.8 m top at z = 0 of base 1) between the two robots with boxes, cylinders,
+    cones and spheres on it, built from open3d primitives (:func:`scene_mesh`). Cones and
+    spheres show the same surface to both robots' sides, so the two cameras share surfaces that
+    fix every direction of the registration, not only the table plane (boxes show each side
+    their own faces: with boxes alone the registration slid by centimetres along the line
+    joining the robots).
 
 Depth camera
     Pinhole (``fx, fy, cx, cy`` in pixels, OpenCV axes: z forward, x right, y down), rendered
@@ -101,6 +103,11 @@ def scene_mesh(rng=None) -> o3d.geometry.TriangleMesh:
     place(cylinder(0.025, 0.15), (cx - 0.15, cy - 0.20), 0.0)
     place(sphere(0.05), (cx - 0.05, cy - 0.08), 0.0)
     place(sphere(0.035), (cx + 0.18, cy + 0.04), 0.0)
+    # cones and spheres show the same surface to both robots' sides (a box shows each side
+    # its own faces): they fix the registration along the line joining the robots
+    place(sphere(0.04), (cx + 0.25, cy - 0.25), 0.0)
+    place(g.create_cone(radius=0.06, height=0.10, resolution=40), (cx - 0.25, cy + 0.05), 0.0)
+    place(g.create_cone(radius=0.045, height=0.14, resolution=40), (cx + 0.22, cy + 0.22), 0.0)
     mesh = parts[0]
     for p in parts[1:]:
         mesh += p

@@ -79,7 +79,7 @@ RANSAC_CONFIDENCE = 0.999
 #: ICP: coarse passes (voxel m, or None for the ICP voxel; correspondence gate m) with wide
 #: gates, then the fine pass whose correspondences give the covariance (a gate of one voxel
 #: keeps the parts one camera alone sees out).
-ICP_COARSE_STAGES = ((0.025, 0.10), (0.012, 0.04), (None, 0.02))
+ICP_COARSE_STAGES = ((0.012, 0.04), (None, 0.02))
 ICP_FINE_GATE_VOXELS = 1.0
 FINE_GATE_SIGMAS = 3.0
 #: Surface noise: points beyond this many robust sigmas of their local plane are left out.
@@ -96,6 +96,10 @@ MIN_FITNESS = 0.2
 #: Two global matches agree on T_base1_base2 within these.
 CONSENSUS_MM = 10.0
 CONSENSUS_DEG = 1.0
+#: Pairs that must agree before the chain starts from them; from a rough start every pair is
+#: registered first and the largest agreeing set wins (a pair now and then slides into a
+#: wrong minimum, and two such can agree).
+CONSENSUS_PAIRS = 3
 POSE_DOF = 6
 
 
@@ -279,10 +283,11 @@ def register_pairs(points1: list, points2: list, T_base1_camera1: list, T_base2_
     ``T_base1_camera1[k]`` / ``T_base2_camera2[k]``: (R, t) of each camera in its robot's base
     at pair k (measured kinematics times the hand-eye). ``start_base1_base2``: a 4x4 guess of
     ``T_base1_base2`` (e.g. the cell's layout, ~1 cm / 1 deg off: ICP's basin is narrow on a
-    table-top scene), or None for FPFH + RANSAC. Pairs are registered from that start until two
-    of them agree on ``T_base1_base2`` (``CONSENSUS_MM``, ``CONSENSUS_DEG``: a global match
-    between views from opposite sides is often wrong, a start at the edge of the basin now
-    and then). Every pair then starts at ``T_camera1_base1 * T_base1_base2 *
+    table-top scene), or None for FPFH + RANSAC. From a guess every pair is registered and
+    the largest set that agrees on ``T_base1_base2`` (``CONSENSUS_MM``, ``CONSENSUS_DEG``, at
+    least ``CONSENSUS_PAIRS``) gives the estimate; without one, pairs are matched globally
+    until ``CONSENSUS_PAIRS`` agree (a global match between views from opposite sides is
+    often wrong, a start at the edge of the basin now and then). Every pair then starts at ``T_camera1_base1 * T_base1_base2 *
     T_base2_camera2`` (fine ICP only), with the estimate updated by each registered pair; a
     pair whose result disagrees with the estimate (a wrong minimum) is left out. Returns the
     registrations (None for a pair that failed) and the final ``T_base1_base2`` as a 4x4 (the
@@ -298,7 +303,6 @@ def register_pairs(points1: list, points2: list, T_base1_camera1: list, T_base2_
         (Ra, ta), (Rb, tb) = T_base1_camera1[k], T_base2_camera2[k]
         return compose(*compose(Ra, ta, res.R, res.t), *inverse(Rb, tb))
 
-    estimate = None
     candidates = []
     for k in tqdm(range(n), desc="depth: first match", disable=quiet):
         start = None
@@ -310,16 +314,14 @@ def register_pairs(points1: list, points2: list, T_base1_camera1: list, T_base2_
             res = register(points1[k], points2[k], start, voxel, seed=k)
         except RegistrationError:
             continue
-        Rk, tk = base_pose(k, res)
-        for Rj, tj in candidates:
-            if _agree(Rk, tk, Rj, tj):
-                estimate = (Rk, tk)
-                break
-        candidates.append((Rk, tk))
-        if estimate is not None:
-            break
-    if estimate is None:
-        raise RegistrationError("no two pairs of depth views agree on T_base1_base2")
+        candidates.append(base_pose(k, res))
+        if start is None and _largest_cluster(candidates)[1] >= CONSENSUS_PAIRS:
+            break  # global matches are slow: stop at the first consensus
+    (R0, t0), size = _largest_cluster(candidates) if candidates else ((None, None), 0)
+    if size < CONSENSUS_PAIRS:
+        raise RegistrationError(f"no {CONSENSUS_PAIRS} pairs of depth views agree on "
+                                "T_base1_base2")
+    estimate = (R0, t0)
     R_all, t_all = [], []
     for k in tqdm(range(n), desc="depth ICP", disable=quiet):
         (Ra, ta), (Rb, tb) = T_base1_camera1[k], T_base2_camera2[k]
@@ -339,6 +341,15 @@ def register_pairs(points1: list, points2: list, T_base1_camera1: list, T_base2_
     if not R_all:
         raise RegistrationError("no pair of depth views registered")
     return out, to_matrix(*estimate)
+
+
+def _largest_cluster(poses):
+    """The mean of the largest set of poses that agree with one of them, and its size."""
+    from scipy.spatial.transform import Rotation
+
+    best = max(([q for q in poses if _agree(*q, *p)] for p in poses), key=len)
+    R = Rotation.from_matrix(np.stack([q[0] for q in best])).mean().as_matrix()
+    return (R, np.mean([q[1] for q in best], axis=0)), len(best)
 
 
 def _agree(Ra, ta, Rb, tb) -> bool:
