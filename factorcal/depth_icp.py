@@ -196,7 +196,8 @@ def register(points1: np.ndarray, points2: np.ndarray, start: np.ndarray | None 
                                       relative_rmse=ICP_RELATIVE_TOL,
                                       max_iteration=ICP_MAX_ITERATIONS)
     T = T0
-    for v, g in ICP_COARSE_STAGES if coarse or is_global else ():  # coarse to fine: a start some cm / deg off still converges
+    # coarse to fine: a start some cm / deg off still converges
+    for v, g in ICP_COARSE_STAGES if coarse or is_global else ():
         s_v, t_v = (source, target) if v is None else (prepare_like(source, v),
                                                        prepare_like(target, v))
         T = np.asarray(reg.registration_icp(s_v, t_v, g, T, plane, crit).transformation)
@@ -287,9 +288,9 @@ def register_pairs(points1: list, points2: list, T_base1_camera1: list, T_base2_
     the largest set that agrees on ``T_base1_base2`` (``CONSENSUS_MM``, ``CONSENSUS_DEG``, at
     least ``CONSENSUS_PAIRS``) gives the estimate; without one, pairs are matched globally
     until ``CONSENSUS_PAIRS`` agree (a global match between views from opposite sides is
-    often wrong, a start at the edge of the basin now and then). Every pair then starts at ``T_camera1_base1 * T_base1_base2 *
-    T_base2_camera2`` (fine ICP only), with the estimate updated by each registered pair; a
-    pair whose result disagrees with the estimate (a wrong minimum) is left out. Returns the
+    often wrong, a start at the edge of the basin now and then). Every pair then starts at
+    ``T_camera1_base1 * T_base1_base2 * T_base2_camera2`` (fine ICP only), with the estimate
+    updated by each registered pair; a pair whose result disagrees with the estimate (a wrong minimum) is left out. Returns the
     registrations (None for a pair that failed) and the final ``T_base1_base2`` as a 4x4 (the
     pairs' simple average; the factor graph does the real estimate).
     """

@@ -14,9 +14,9 @@ Stream noise
     the block's residuals w.r.t. every stream sample at ``t``), re-evaluated at every
     linearisation, and the block is whitened by its Cholesky factor. A stream whose CSV carries
     a full covariance per sample (``Stream.cov``, e.g. an ICP registration) enters
-    ``Sigma_delta`` with that sample's 6x6 block instead of ``diag(sigma^2)``. This equals the Schur
-    complement of per-sample pose variables with priors, so the marginal covariances include the
-    robot's and the tracker's noise, at the cost of one batched factor (GTSAM_NOTES: batched
+    ``Sigma_delta`` with that sample's 6x6 block instead of ``diag(sigma^2)``. This equals the
+    Schur complement of per-sample pose variables with priors, so the marginal covariances
+    include the robot's and the tracker's noise, at the cost of one batched factor (GTSAM_NOTES: batched
     numpy factors are ~45x faster than one CustomFactor per measurement).
 
 Variables
