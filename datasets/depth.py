@@ -323,3 +323,52 @@ def rig_dual_robot_depth(rng, seed, n=8, depth_sigma_1m=DEPTH_SIGMA_1M,
                        *compose(R_b1b2, p_b1b2, R_bc[1][i], p_bc[1][i])) for i in ok]
     w.truth["depth"]["T_camera1_camera2"] = [to_matrix(R, p / MM).tolist() for R, p in true_12]
     return w
+
+
+def accuracy(seeds, depth_sigma_1m=DEPTH_SIGMA_1M, quiet=False, **kw) -> dict:
+    """T_base1_base2 error of the depth-only rig over seeds (simulate, calibrate from the
+    files): RMS error and RMS reported sigma (translation mm, rotation deg), mean NEES."""
+    import tempfile
+
+    import yaml
+    from tqdm import tqdm
+
+    from factorcal.solve import calibrate
+
+    from .rigs import simulate
+
+    err, sig, nees = [], [], []
+    for seed in tqdm(list(seeds), desc="dual_robot_depth", disable=quiet):
+        with tempfile.TemporaryDirectory() as d:
+            out = simulate("dual_robot_depth", d, seed=seed, depth_sigma_1m=depth_sigma_1m, **kw)
+            sol = calibrate(out)
+            M = np.array(yaml.safe_load((out / "truth.yaml").read_text())
+                         ["transforms"]["T_base1_base2"]["matrix"])
+        e = depth_icp.pose_error(*sol.values["T_base1_base2"], M[:3, :3], M[:3, 3] * MM)
+        C = sol.covariance["T_base1_base2"]
+        err.append(e)
+        sig.append(np.sqrt(np.diag(C)))
+        nees.append(float(e @ np.linalg.solve(C, e)))
+    err, sig = np.array(err), np.array(sig)
+
+    def rms(a, sl, unit):
+        return float(np.sqrt(np.mean(np.sum(a[:, sl] ** 2, axis=1))) * unit)
+
+    return {"seeds": len(err), "depth_sigma_1m_mm": depth_sigma_1m / MM,
+            "rms_error_mm": rms(err, slice(3, 6), 1 / MM),
+            "rms_error_deg": rms(err, slice(0, 3), 180 / np.pi),
+            "rms_sigma_mm": rms(sig, slice(3, 6), 1 / MM),
+            "rms_sigma_deg": rms(sig, slice(0, 3), 180 / np.pi),
+            "mean_nees": float(np.mean(nees))}
+
+
+if __name__ == "__main__":  # python -m factorcal.datasets.depth --seeds 12 --noise-mm 3
+    import argparse
+
+    ap = argparse.ArgumentParser(description="T_base1_base2 accuracy of the depth-only rig")
+    ap.add_argument("--seeds", type=int, default=12)
+    ap.add_argument("--noise-mm", type=float, default=DEPTH_SIGMA_1M / MM,
+                    help="depth noise std at 1 m, mm (grows with z^2)")
+    ap.add_argument("--pairs", type=int, default=8)
+    a = ap.parse_args()
+    print(accuracy(range(a.seeds), a.noise_mm * MM, n=a.pairs))
