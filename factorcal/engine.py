@@ -12,9 +12,11 @@ Stream noise
     residuals at one time ``t`` form a block whose covariance is
     ``Sigma_b = diag(sigma_meas^2) + J_delta Sigma_delta J_delta^T`` (``J_delta`` the Jacobian of
     the block's residuals w.r.t. every stream sample at ``t``), re-evaluated at every
-    linearisation, and the block is whitened by its Cholesky factor. This equals the Schur
-    complement of per-sample pose variables with priors, so the marginal covariances include the
-    robot's and the tracker's noise, at the cost of one batched factor (GTSAM_NOTES: batched
+    linearisation, and the block is whitened by its Cholesky factor. A stream whose CSV carries
+    a full covariance per sample (``Stream.cov``, e.g. an ICP registration) enters
+    ``Sigma_delta`` with that sample's 6x6 block instead of ``diag(sigma^2)``. This equals the
+    Schur complement of per-sample pose variables with priors, so the marginal covariances
+    include the robot's and the tracker's noise, at the cost of one batched factor (GTSAM_NOTES: batched
     numpy factors are ~45x faster than one CustomFactor per measurement).
 
 Variables
@@ -286,7 +288,8 @@ class Problem:
             t = times[np.sort(np.concatenate(parts))]
             grp = Group.build("loop", cycle, t, g, label="loop/" + g.name(cycle[0][0]))
             sigma = [g.edge(i).stream for i in grp.samples]
-            if all(s.sigma_rotation == 0 and s.sigma_translation == 0 for s in sigma):
+            if all(s.sigma_rotation == 0 and s.sigma_translation == 0 and s.cov is None
+                   for s in sigma):
                 raise InputError(
                     "dataset.yaml",
                     f"transforms[{cycle[0][0]}].sigma",
@@ -347,6 +350,12 @@ class Problem:
             st = self.graph.edge(i).stream
             diag += [st.sigma_rotation**2] * 3 + [st.sigma_translation**2] * 3
         self.sigma_delta_sq = np.asarray(diag)
+        # Streams with a full covariance per sample (their diag entries above are 0): the
+        # sample of each residual's time, -1 where the stream has none (its Jd columns are 0).
+        self.cov_streams = [i for i in self.graph.streams
+                            if self.graph.edge(i).stream.cov is not None]
+        residual_time = np.concatenate(block_time)
+        self.cov_sample = {i: self.graph.sample_index(i, residual_time) for i in self.cov_streams}
         self.var_cols = {}
         col = 0
         for v in self.variables.values():
@@ -614,7 +623,14 @@ class Problem:
         for d, L in self._block_factors(Jd):
             idx = self.blocks[d]
             z = np.linalg.solve(np.swapaxes(L, 1, 2), np.linalg.solve(L, y[idx][..., None]))
-            delta_b = -self.sigma_delta_sq * np.einsum("bkj,bk->bj", Jd[idx], z[..., 0])
+            g = np.einsum("bkj,bk->bj", Jd[idx], z[..., 0])  # J_d^T Sigma_b^-1 y per block
+            delta_b = -self.sigma_delta_sq * g
+            for i in self.cov_streams:  # full-covariance streams: -C_k J_d^T Sigma_b^-1 y
+                k = self.cov_sample[i][idx[:, 0]]
+                on = np.flatnonzero(k >= 0)
+                c = self.stream_col[i]
+                delta_b[on, c:c + POSE_DOF] = -np.einsum(
+                    "bij,bj->bi", self.graph.edge(i).stream.cov[k[on]], g[on, c:c + POSE_DOF])
             for i, c in self.stream_col.items():
                 smp = sample_of_row[i][idx].max(axis=1)  # the block's sample of stream i
                 has = smp >= 0
@@ -627,8 +643,7 @@ class Problem:
         """(block size, L (nb, d, d)) with L L^T = Sigma_b, robust weights included."""
         var = self.sigma_meas**2
         for d, idx in self.blocks.items():
-            Jdb = Jd[idx]  # (nb, d, S6)
-            S = (Jdb * self.sigma_delta_sq) @ np.swapaxes(Jdb, 1, 2)  # J Sigma J^T
+            S = self._delta_cov(Jd[idx], idx)  # J Sigma J^T
             S[:, np.arange(d), np.arange(d)] += var[idx]
             diag = S[:, np.arange(d), np.arange(d)]
             S[:, np.arange(d), np.arange(d)] = diag / np.maximum(self.weights[idx], MIN_WEIGHT)
@@ -671,8 +686,7 @@ class Problem:
             by_size.setdefault(len(idx), []).append(idx)
         for d, lists in by_size.items():
             idx = np.stack(lists)
-            Jdb = Jd[idx]
-            S = (Jdb * self.sigma_delta_sq) @ np.swapaxes(Jdb, 1, 2)  # J Sigma J^T
+            S = self._delta_cov(Jd[idx], idx)  # J Sigma J^T
             S[:, np.arange(d), np.arange(d)] += var[idx]
             x = np.linalg.solve(_cholesky(S), r[idx][..., None])[..., 0]
             total += float(np.sum(x**2))
@@ -682,7 +696,28 @@ class Problem:
         """Marginal std of each raw residual (measurement and stream noise), for reporting."""
         r, J, Jd, _ = self.evaluate(values, want_parameters=False)
         var = self.sigma_meas**2 + np.einsum("ik,k,ik->i", Jd, self.sigma_delta_sq, Jd)
+        if self.cov_streams:
+            idx = np.arange(len(r))[:, None]
+            var += self._delta_cov(Jd[idx], idx, diag=False)[:, 0, 0]
         return r, np.sqrt(var)
+
+    def _delta_cov(self, Jdb, idx, diag: bool = True):
+        """``J_delta Sigma_delta J_delta^T`` per noise block: Jdb (nb, d, 6 * n_streams) the
+        blocks' stream-noise Jacobians, idx (nb, d) their residual indices (a block's residuals
+        share one time). Diagonal streams by their sigma (``diag``), full-covariance streams
+        by the 6x6 covariance of their sample at the block's time."""
+        if diag:
+            S = (Jdb * self.sigma_delta_sq) @ np.swapaxes(Jdb, 1, 2)
+        else:
+            S = np.zeros(Jdb.shape[:2] + (Jdb.shape[1],))
+        for i in self.cov_streams:
+            k = self.cov_sample[i][idx[:, 0]]
+            on = np.flatnonzero(k >= 0)
+            if on.size:
+                c = self.stream_col[i]
+                Jc = Jdb[on, :, c : c + POSE_DOF]
+                S[on] += Jc @ self.graph.edge(i).stream.cov[k[on]] @ np.swapaxes(Jc, 1, 2)
+        return S
 
 
 def _cholesky(S):
