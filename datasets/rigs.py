@@ -725,7 +725,38 @@ def rig_camera_intrinsics(rng, seed, n=15):
     return w
 
 
-def rig_dual_robot(rng, seed, n=15):
+def _touch_poses(rng, n, R_b1b2, p_b1b2, tip1, tip2, contact_sigma_m):
+    """Seed 003's touching pointer tips: n contact points over the shared workspace, each
+    robot's flange pose that puts its tip there (approaching from its side, tilted up to
+    30 deg), robot 2's off by the contact tolerance."""
+    p_b1_contact = np.array([0.6, 0.0, 0.3]) + rng.uniform(-0.2, 0.2, size=(n, 3))
+    R_b1f1 = np.stack([Rotation.from_euler("y", 90, degrees=True).as_matrix() @ _rot(rng, 30)
+                       for _ in range(n)])
+    t_b1f1 = p_b1_contact - np.einsum("nij,j->ni", R_b1f1, tip1)
+    R_b2b1, p_b2b1 = inverse(R_b1b2, p_b1b2)
+    p_b2_contact = np.einsum("ij,nj->ni", R_b2b1, p_b1_contact) + p_b2b1
+    R_b2f2 = np.stack([Rotation.from_euler("y", 90, degrees=True).as_matrix() @ _rot(rng, 30)
+                       for _ in range(n)])
+    t_b2f2 = p_b2_contact - np.einsum("nij,j->ni", R_b2f2, tip2)
+    t_b2f2 = t_b2f2 + rng.normal(size=(n, 3)) * contact_sigma_m
+    return (R_b1f1, t_b1f1), (R_b2f2, t_b2f2)
+
+
+def _add_touch_parts(w: RigWriter, t, tip1, tip2, contact_sigma_mm):
+    w.sensors["pointer1"] = {"kind": "pointer", "frame": "flange1",
+                             "tip": [float(x / MM) for x in tip1]}
+    w.targets["tip2"] = {"kind": "point", "frame": "flange2",
+                         "position": [float(x / MM) for x in tip2]}
+    w.observation({"sensor": "pointer1", "target": "tip2", "sigma": contact_sigma_mm},
+                  "touches.csv", ["t"], [[f"{ti:.6f}"] for ti in t])
+
+
+def rig_dual_robot(rng, seed, n=15, touches=0):
+    """Seed 003's cell: a camera on each KUKA sees one board between them; T_base1_base2, the
+    hand-eyes and the board pose unknown. ``touches``: the pointer tips (seed 003's validation
+    protocol) also touch that many times after the board views (drawn from a random stream of
+    their own), as a point-pair observation ``touches.csv``: held out, they give seed 003's
+    linear and Z-rotation errors (factorcal.validate)."""
     w = RigWriter("dual_robot", seed, rng)
     pts = _board_points(BOARD["rows"], BOARD["cols"], BOARD["square_mm"] * MM)
     # Two KUKA bases 1.2 m apart, facing each other; the board lies between them.
@@ -736,13 +767,22 @@ def rig_dual_robot(rng, seed, n=15):
     w.unknown("base1", "base2", R_b1b2, p_b1b2)
     w.unknown("base1", "board", R_b1w, p_b1w)
     R_b2w, p_b2w = compose(*inverse(R_b1b2, p_b1b2), R_b1w, p_b1w)
+    tip1, tip2, contact_sigma_mm = np.array([0.0, 0.0, 0.10]), np.array([0.0, 0.0, 0.12]), 0.1
+    t_touch = 3000.0 + np.arange(touches)
+    touch = _touch_poses(np.random.default_rng([seed, 3]), touches, R_b1b2, p_b1b2, tip1, tip2,
+                         contact_sigma_mm * MM) if touches else None
     for k, (R_bw, p_bw) in enumerate([(R_b1w, p_b1w), (R_b2w, p_b2w)], start=1):
         K = _camera_intrinsics(rng)
         R_fc, p_fc = _hand_camera(rng)
         R_bc, t_bc, uv = _camera_views(rng, n, R_bw, p_bw, K, pts)
         R_bf, t_bf = compose(R_bc, t_bc, *inverse(R_fc, p_fc))
         t = np.arange(n) * 1.0 + 1000.0 * (k - 1)  # the robots take turns
-        w.stream(f"base{k}", f"flange{k}", f"robot{k}.csv", t, R_bf, t_bf, ROBOT_SIGMA)
+        t_s, R_s, p_s = t, R_bf, t_bf
+        if touch is not None:
+            t_s = np.concatenate([t, t_touch])
+            R_s = np.concatenate([R_bf, touch[k - 1][0]])
+            p_s = np.concatenate([t_bf, touch[k - 1][1]])
+        w.stream(f"base{k}", f"flange{k}", f"robot{k}.csv", t_s, R_s, p_s, ROBOT_SIGMA)
         w.unknown(f"flange{k}", f"camera{k}", R_fc, p_fc)
         w.sensors[f"cam{k}"] = {"kind": "camera", "frame": f"camera{k}", "model": "opencv5",
                                 "intrinsics": {kk: (float(v) if kk != "dist" else
@@ -751,6 +791,8 @@ def rig_dual_robot(rng, seed, n=15):
         w.observation({"sensor": f"cam{k}", "target": "board", "sigma_px": CORNER_SIGMA_PX},
                       f"corners{k}.csv", ["t", "corner", "u", "v"], _corner_rows(t, uv, rng))
     _board_target(w)
+    if touches:
+        _add_touch_parts(w, t_touch, tip1, tip2, contact_sigma_mm)
     return w
 
 
@@ -784,29 +826,14 @@ def rig_pointer_touch(rng, seed, n=25):
     p_b1b2 = np.array([1.2, 0.0, 0.0]) + rng.normal(size=3) * 0.02
     tip1 = np.array([0.0, 0.0, 0.10])  # pointer tips on the flanges' z axes
     tip2 = np.array([0.0, 0.0, 0.12])
-    # contact points spread over the shared workspace, each robot approaching from its side
-    p_b1_contact = np.array([0.6, 0.0, 0.3]) + rng.uniform(-0.2, 0.2, size=(n, 3))
-    R_b1f1 = np.stack([Rotation.from_euler("y", 90, degrees=True).as_matrix() @ _rot(rng, 30)
-                       for _ in range(n)])
-    t_b1f1 = p_b1_contact - np.einsum("nij,j->ni", R_b1f1, tip1)
-    R_b2b1, p_b2b1 = inverse(R_b1b2, p_b1b2)
-    p_b2_contact = np.einsum("ij,nj->ni", R_b2b1, p_b1_contact) + p_b2b1
-    R_b2f2 = np.stack([Rotation.from_euler("y", 90, degrees=True).as_matrix() @ _rot(rng, 30)
-                       for _ in range(n)])
-    t_b2f2 = p_b2_contact - np.einsum("nij,j->ni", R_b2f2, tip2)
-    # the tips touch within a contact tolerance (sigma of the point pair)
-    contact_sigma_mm = 0.1
-    t_b2f2 = t_b2f2 + rng.normal(size=(n, 3)) * contact_sigma_mm * MM
+    contact_sigma_mm = 0.1  # the tips touch within a contact tolerance (the point pair's sigma)
+    (R_b1f1, t_b1f1), (R_b2f2, t_b2f2) = _touch_poses(rng, n, R_b1b2, p_b1b2, tip1, tip2,
+                                                      contact_sigma_mm * MM)
     t = np.arange(n) * 1.0
     w.stream("base1", "flange1", "robot1.csv", t, R_b1f1, t_b1f1, ROBOT_SIGMA)
     w.stream("base2", "flange2", "robot2.csv", t, R_b2f2, t_b2f2, ROBOT_SIGMA)
     w.unknown("base1", "base2", R_b1b2, p_b1b2)
-    w.sensors["pointer1"] = {"kind": "pointer", "frame": "flange1",
-                             "tip": [float(x / MM) for x in tip1]}
-    w.targets["tip2"] = {"kind": "point", "frame": "flange2",
-                         "position": [float(x / MM) for x in tip2]}
-    w.observation({"sensor": "pointer1", "target": "tip2", "sigma": contact_sigma_mm},
-                  "touches.csv", ["t"], [[f"{ti:.6f}"] for ti in t])
+    _add_touch_parts(w, t, tip1, tip2, contact_sigma_mm)
     return w
 
 

@@ -449,6 +449,18 @@ def plus_table(res: dict | None) -> list[str]:
     return lines
 
 
+def seed003_table(res: dict) -> list[str]:
+    lines = ["## Seed 003's validation on its twin: calibrated from the boards, scored on held-out "
+             "touching pointer tips (robot 0.05 mm / 0.01 deg, corners 0.3 px, contact 0.1 mm)",
+             "", "| method | seeds | linear error mean ± std | Z-axis rotation error mean ± std |",
+             "|---|---|---|---|"]
+    for name, m in res["mean"].items():
+        lines.append(f"| {name} | {m['seeds']} | {m['linear_mean']:.3f} ± {m['linear_std']:.3f} "
+                     f"mm | {m['z_rotation_mean']:.3f} ± {m['z_rotation_std']:.3f} deg |")
+    lines.append("| seed 003 (real KUKA cell, published) | | 2.76 ± 1.16 mm | 0.74 deg |")
+    return lines
+
+
 # --- speed ---------------------------------------------------------------------------------------
 
 
@@ -590,6 +602,9 @@ def run_bench(quick: bool = False, out_dir: Path | None = None, rigs=None, seeds
         say("\n".join(accuracy_tables(acc)) + "\n", flush=True)
         report["opencv_chessboard"] = opencv_chessboard(tmp)
         say("\n".join(chessboard_table(report["opencv_chessboard"])) + "\n", flush=True)
+        from .validate import dual_robot_touch_comparison
+        report["seed003"] = dual_robot_touch_comparison(range(n_seeds), tmp / "seed003")
+        say("\n".join(seed003_table(report["seed003"])) + "\n", flush=True)
         report["plus"] = None if quick else plus_recordings(tmp)
         if not quick:
             say("\n".join(plus_table(report["plus"])) + "\n", flush=True)

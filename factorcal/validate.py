@@ -845,6 +845,65 @@ def flat_metrics(doc: dict) -> dict:
     return out
 
 
+def keep_observations(dataset_dir, out_dir, files) -> Path:
+    """A copy of a dataset with only the observations whose CSV is in ``files`` (the streams,
+    transforms, sensors and targets unchanged): calibration data and held-out data of one
+    recording that differ in what they observe (boards to calibrate, tips to validate)."""
+    import shutil
+
+    import yaml
+
+    src, out = Path(dataset_dir), Path(out_dir)
+    if out.exists():
+        shutil.rmtree(out)
+    shutil.copytree(src, out)
+    doc = yaml.safe_load((out / "dataset.yaml").read_text())
+    doc["observations"] = [o for o in doc["observations"] if o["file"] in set(files)]
+    (out / "dataset.yaml").write_text(yaml.safe_dump(doc, sort_keys=False))
+    return out
+
+
+def dual_robot_touch_comparison(seeds, workdir, touches: int = 25) -> dict:
+    """Seed 003's validation on its twin: the dual-robot cell calibrated from the board views
+    alone, by factorcal's joint graph and by seed 003's sequential recipe (two Tsai hand-eyes,
+    then b1Hb2 = b1Hw * b2Hw^-1), each scored on the held-out touching pointer tips (linear
+    error, Z-axis rotation error). Returns per method the per-seed figures and their means."""
+    from factorcal.datasets.rigs import simulate
+
+    from .baselines import dual_robot_sequential
+    from .dataset import load_dataset
+    from .result import write_result
+    from .solve import calibrate
+
+    out: dict = {"factorcal joint": [], "seed 003 sequential (Tsai)": []}
+    for seed in seeds:
+        d = simulate("dual_robot", Path(workdir) / f"dr_{seed}", seed=seed, touches=touches)
+        calib = keep_observations(d, Path(workdir) / f"dr_{seed}_boards",
+                                  ["corners1.csv", "corners2.csv"])
+        held = keep_observations(d, Path(workdir) / f"dr_{seed}_touches", ["touches.csv"])
+        res_dir = Path(workdir) / f"dr_{seed}_result"
+        write_result(calibrate(calib), res_dir)
+        joint = load_result(res_dir)
+        seq = load_result(res_dir)  # the same document with the sequential estimates in it
+        scale = UNIT_SCALE[seq["length_unit"]]
+        for name, M in dual_robot_sequential(load_dataset(calib)).items():
+            if name in seq["transforms"]:
+                M = np.array(M, float)
+                M[:3, 3] /= scale
+                seq["transforms"][name] = {**seq["transforms"][name], "matrix": M.tolist(),
+                                           "translation": M[:3, 3].tolist()}
+        for method, doc in (("factorcal joint", joint), ("seed 003 sequential (Tsai)", seq)):
+            m = next(x for x in validate(doc, held)["metrics"].values()
+                     if x["kind"] == "pointer_touch")
+            out[method].append({k: m[k] for k in ("linear_mean", "linear_std",
+                                                  "z_rotation_mean", "z_rotation_std")})
+    summary = {}
+    for method, rows in out.items():
+        summary[method] = {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
+        summary[method]["seeds"] = len(rows)
+    return {"per_seed": out, "mean": summary, "unit": "mm", "angle_unit": "deg"}
+
+
 def holdout_split(dataset_dir, calib_dir, valid_dir, every: int = 4) -> tuple[Path, Path]:
     """Split a dataset by time into a calibration set and a held-out set: every ``every``-th
     distinct time (of all streams and observations) goes to ``valid_dir``, the rest to

@@ -469,3 +469,16 @@ def test_plus_3d_error_of_plus_calibration_matches_plus(tmp_path, v):
     assert abs(m["reprojection_3d"]["mean"] - mean) < PLUS_3D_TOLERANCE_MM
     assert abs(m["reprojection_3d"]["std"] - std) < PLUS_3D_TOLERANCE_MM
     assert len(m["reprojection_3d_per_pattern"]) == 3
+
+
+def test_seed003_touch_validation_joint_against_sequential(tmp_path):
+    """Seed 003's protocol on its twin: calibrated from the boards alone, the joint graph's
+    held-out touching tips meet closer than seed 003's sequential recipe's, seed by seed, in
+    linear and Z-rotation error; and the joint error is at the level its own sigma and the
+    contact tolerance allow (a few tenths of a mm), far under seed 003's 2.76 mm."""
+    from factorcal.validate import dual_robot_touch_comparison
+
+    r = dual_robot_touch_comparison(range(2), tmp_path)
+    for j, q in zip(r["per_seed"]["factorcal joint"], r["per_seed"]["seed 003 sequential (Tsai)"]):
+        assert j["linear_mean"] < q["linear_mean"] and j["z_rotation_mean"] < q["z_rotation_mean"]
+    assert r["mean"]["factorcal joint"]["linear_mean"] < 1.0
