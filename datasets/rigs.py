@@ -15,9 +15,13 @@ Rigs:
     robotic_us         seed 002's whole cell: robot-held tracked probe, Z phantom; tracker in
                        the base, marker on the flange, image in the marker, spacing all unknown.
     handeye            seed 004: eye-in-hand camera, 8x6 board of 25 mm, unknown intrinsics.
+    handeye_fixed      eye-to-hand: a camera fixed in the base sees a board on the flange.
     camera_intrinsics  seed 003's camera calibration: a hand-held board, one pose per view.
     dual_robot         seed 003: a camera on each robot, one shared board, T_base1_base2 unknown.
     tracker_robot      seed 002: tracker to robot from tracked marker poses (AX = YB).
+    tracker_robot_points  seed 002: the same by point-to-point registration of tip positions.
+    sphere_tracked     seed 002: tracked probe, 30 mm sphere (circle centre and radius).
+    dual_robot_depth   seed 003: depth only (point-to-plane ICP pairs with their covariance).
     pointer_touch      seed 003: pointer tips of two robots touching, T_base1_base2 unknown.
 """
 
@@ -683,6 +687,37 @@ def _camera_part(w: RigWriter, rng, t, n):
     return compose(R_bc, t_bc, *inverse(R_fc, p_fc))
 
 
+def rig_handeye_fixed(rng, seed, n=20):
+    """Eye-to-hand (seed 003 / 004's other mounting): a camera fixed in the base (unknown
+    T_base_camera, unknown intrinsics) sees a board carried by the flange (unknown
+    T_flange_board) in n robot poses."""
+    w = RigWriter("handeye_fixed", seed, rng)
+    K = _camera_intrinsics(rng)
+    pts = _board_points(BOARD["rows"], BOARD["cols"], BOARD["square_mm"] * MM)
+    # the camera 1.2 m from the base, looking back at the workspace
+    R_bc = Rotation.from_euler("xyz", [-110, 0, 90], degrees=True).as_matrix() @ _rot(rng, 5)
+    p_bc = np.array([1.2, 0.1, 0.5]) + rng.normal(size=3) * 0.02
+    R_fb = _rot(rng, 20.0)  # the board on the flange, 5-8 cm out
+    p_fb = np.array([0.0, -0.1, 0.06]) + rng.normal(size=3) * 0.01
+    # board poses seen from the camera: _camera_views in the board's frame, then inverted
+    R_wc, t_wc, uv = _camera_views(rng, n, np.eye(3), np.zeros(3), K, pts)
+    R_cb, t_cb = inverse(R_wc, t_wc)  # T_camera_board per view
+    R_bb, t_bb = compose(R_bc, p_bc, R_cb, t_cb)  # T_base_board
+    R_bf, t_bf = compose(R_bb, t_bb, *inverse(R_fb, p_fb))
+    t = np.arange(n) * 1.0
+    w.stream("base", "flange", "robot.csv", t, R_bf, t_bf, ROBOT_SIGMA)
+    w.unknown("base", "camera", R_bc, p_bc)
+    w.unknown("flange", "board", R_fb, p_fb)
+    w.sensors["cam"] = {"kind": "camera", "frame": "camera", "model": "opencv5",
+                        "intrinsics": "unknown", "image_size": list(CAMERA_SIZE)}
+    w.truth["intrinsics"]["cam"] = {k: (float(v) if k != "dist" else [float(x) for x in v])
+                                    for k, v in K.items()}
+    _board_target(w)
+    w.observation({"sensor": "cam", "target": "board", "sigma_px": CORNER_SIGMA_PX},
+                  "corners.csv", ["t", "corner", "u", "v"], _corner_rows(t, uv, rng))
+    return w
+
+
 def rig_handeye(rng, seed, n=20, motion="free"):
     w = RigWriter("handeye", seed, rng)
     K = _camera_intrinsics(rng)
@@ -817,6 +852,36 @@ def rig_tracker_robot(rng, seed, n=30):
     return w
 
 
+def rig_tracker_robot_points(rng, seed, n=20):
+    """Seed 002's camera-to-robot step by point-to-point registration: the robot brings the
+    tracked probe tip to n positions; the tip is known on the flange (robot side) and in the
+    probe marker (tracker side), only the two tip positions are compared (point pairs, no
+    orientation), T_base_tracker unknown."""
+    w = RigWriter("tracker_robot_points", seed, rng)
+    R_bt = Rotation.from_euler("xyz", [0, 110, 180], degrees=True).as_matrix() @ _rot(rng, 10)
+    p_bt = np.array([1.8, 0.2, 0.6]) + rng.normal(size=3) * 0.05
+    R_fm = _rot(rng, 20.0)  # the marker on the probe housing (not needed by the registration)
+    p_fm = np.array([0.0, 0.05, 0.08]) + rng.normal(size=3) * 0.01
+    tip_flange = np.array([0.0, 0.0, 0.15])
+    tip_marker = inverse(R_fm, p_fm)[0] @ tip_flange + inverse(R_fm, p_fm)[1]
+    R_nom = Rotation.from_euler("y", 90, degrees=True).as_matrix()
+    R_bf = np.stack([R_nom @ _rot(rng, 15.0) for _ in range(n)])
+    t_bf = np.array([0.6, 0.0, 0.4]) + rng.uniform(-0.2, 0.2, size=(n, 3))
+    R_tm, t_tm = compose(*inverse(R_bt, p_bt), *compose(R_bf, t_bf, R_fm, p_fm))
+    t = np.arange(n) * 1.0
+    w.stream("base", "flange", "robot.csv", t, R_bf, t_bf, ROBOT_SIGMA)
+    w.stream("tracker", "probe_marker", "tracker_marker.csv", t, R_tm, t_tm, TRACKER_SIGMA)
+    w.unknown("base", "tracker", R_bt, p_bt)
+    w.sensors["tip"] = {"kind": "pointer", "frame": "flange",
+                        "tip": [float(x / MM) for x in tip_flange]}
+    w.targets["tip_in_marker"] = {"kind": "point", "frame": "probe_marker",
+                                  "position": [float(x / MM) for x in tip_marker]}
+    # the two tips are one physical point: all the noise is the streams' (a token sigma here)
+    w.observation({"sensor": "tip", "target": "tip_in_marker", "sigma": 0.001},
+                  "tip_positions.csv", ["t"], [[f"{ti:.6f}"] for ti in t])
+    return w
+
+
 def rig_pointer_touch(rng, seed, n=25):
     """Seed 003's validation protocol used as calibration data: a pointer on each KUKA's
     flange, the two tips brought together at n places of the shared workspace; the tips'
@@ -844,9 +909,11 @@ RIGS = {
     "sphere_tracked": rig_sphere_tracked,
     "robotic_us": rig_robotic_us,
     "handeye": rig_handeye,
+    "handeye_fixed": rig_handeye_fixed,
     "camera_intrinsics": rig_camera_intrinsics,
     "dual_robot": rig_dual_robot,
     "tracker_robot": rig_tracker_robot,
+    "tracker_robot_points": rig_tracker_robot_points,
     "pointer_touch": rig_pointer_touch,
     "dual_robot_depth": lambda rng, seed, **kw: __import__(
         "factorcal.datasets.depth", fromlist=["rig"]).rig_dual_robot_depth(rng, seed, **kw),

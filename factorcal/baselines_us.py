@@ -404,6 +404,31 @@ def sphere_centre_as_point(ds) -> dict:
     return out
 
 
+def hand_eye_fixed_opencv(ds, method: str) -> dict:
+    """Eye-to-hand by OpenCV (camera fixed in the base, board on the flange): calibrateCamera's
+    board poses T_camera_board_i, then calibrateHandEye with T_flange_base_i as "gripper2base"
+    (it returns T_base_camera as "cam2gripper"), or calibrateRobotWorldHandEye with
+    T_board_camera_i as "world2cam" (T_board_camera T_camera_base = T_board_flange
+    T_flange_base: world = camera, cam = board; it returns T_camera_base and T_board_flange)."""
+    import cv2
+
+    from .baselines import _views
+
+    R_bf, t_bf, R_cb, t_cb = _views(ds)
+    R_fb, t_fb = inverse(R_bf, t_bf)
+    if method in HAND_EYE_METHODS:
+        R, t = cv2.calibrateHandEye(list(R_fb), list(t_fb[..., None]), list(R_cb),
+                                    list(t_cb[..., None]), method=HAND_EYE_METHODS[method])
+        return {"T_base_camera": to_matrix(np.asarray(R), np.asarray(t).reshape(3))}
+    R_bc_, t_bc_ = inverse(R_cb, t_cb)  # T_board_camera
+    R_cb0, t_cb0, R_bdf, t_bdf = cv2.calibrateRobotWorldHandEye(
+        list(R_bc_), list(t_bc_[..., None]), list(R_fb), list(t_fb[..., None]),
+        method=ROBOT_WORLD_METHODS[method])
+    return {"T_base_camera": to_matrix(*inverse(np.asarray(R_cb0), np.asarray(t_cb0).reshape(3))),
+            "T_flange_board": to_matrix(*inverse(np.asarray(R_bdf),
+                                                 np.asarray(t_bdf).reshape(3)))}
+
+
 BASELINES = {
     "zphantom_tracked": {
         "seed 002 similar triangles": zphantom_similar_triangles,
@@ -414,6 +439,8 @@ BASELINES = {
     "dual_robot": {"seed 003 sequential (Tsai)": dual_robot_sequential},
     "handeye": {name: partial(_hand_eye, method=name)
                 for name in (*HAND_EYE_METHODS, *ROBOT_WORLD_METHODS)},
+    "handeye_fixed": {name: partial(hand_eye_fixed_opencv, method=name)
+                      for name in (*HAND_EYE_METHODS, *ROBOT_WORLD_METHODS)},
     "tracker_robot": {name: partial(tracker_robot_opencv, method=name)
                       for name in (*HAND_EYE_METHODS, *ROBOT_WORLD_METHODS)},
 }

@@ -46,8 +46,8 @@ TARGET_GROWTH = 12.0
 #: rigs of the accuracy table (seed 002's phantoms and cell, seed 004's BXp and hand-eye,
 #: seed 003's dual robot and pointer touch, seed 002's tracker-robot AX = YB)
 ACCURACY_RIGS = ("zphantom_tracked", "crosswire_tracked", "sphere_tracked", "bxp", "handeye",
-                 "dual_robot", "tracker_robot", "pointer_touch", "robotic_us",
-                 "dual_robot_depth")
+                 "handeye_fixed", "dual_robot", "tracker_robot", "tracker_robot_points",
+                 "pointer_touch", "robotic_us", "dual_robot_depth")
 SCALING_FRAMES = (300, 1000, 3000, 10000)
 
 

@@ -28,7 +28,7 @@ EXACT_ROTATION_RAD = 1e-5
 EXACT_SPACING_M_PX = 1e-9
 EXACT_POINT_M = 1e-7
 #: The rigs the new baselines run on, and the seeds of the standard-noise comparison.
-NEW_RIGS = ("zphantom_tracked", "bxp", "dual_robot", "tracker_robot")
+NEW_RIGS = ("zphantom_tracked", "bxp", "dual_robot", "tracker_robot", "handeye_fixed")
 SEEDS = 8
 #: With 5 % gross wire outliers PLUS's rejection must bring the error back under this, while
 #: the plain least squares is thrown off by more than the second.
