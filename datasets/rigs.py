@@ -20,7 +20,6 @@ Rigs:
     dual_robot         seed 003: a camera on each robot, one shared board, T_base1_base2 unknown.
     tracker_robot      seed 002: tracker to robot from tracked marker poses (AX = YB).
     tracker_robot_points  seed 002: the same by point-to-point registration of tip positions.
-    sphere_tracked     seed 002: tracked probe, 30 mm sphere (circle centre and radius).
     dual_robot_depth   seed 003: depth only (point-to-plane ICP pairs with their covariance).
     pointer_touch      seed 003: pointer tips of two robots touching, T_base1_base2 unknown.
 """
