@@ -510,11 +510,16 @@ def _wire_cuts(Ri, ti, t):
             np.concatenate(rows_w)[order])
 
 
-def rig_zphantom_tracked(rng, seed, n=160, lag=None):
+def rig_zphantom_tracked(rng, seed, n=160, lag=None, registration_prior=None):
     """``lag`` (s): the moving scan of ``_zphantom_moving_sweep``, the image timestamps early by
     ``lag`` against the 30 Hz tracker, the sensor declared ``time_offset: unknown`` and the
     true offset in truth.yaml under ``time_offsets``. None: seed 002's scan, tracker and images
-    on the same clock (the default, unchanged)."""
+    on the same clock (the default, unchanged).
+
+    ``registration_prior`` (translation mm, rotation deg): the phantom registration
+    (phantom_marker -> wires) is not taken as exact but refined jointly from a prior drawn
+    with that noise around the truth (PLUS's registration: 0.40 mm), from a random stream of
+    its own."""
     w = RigWriter("zphantom_tracked", seed, rng)
     R_mi, p_mi = _probe_image_offset(rng, 120.0)
     if lag is None:
@@ -527,7 +532,23 @@ def rig_zphantom_tracked(rng, seed, n=160, lag=None):
     if lag is not None:
         w.sensors["us"]["time_offset"] = "unknown"
         w.truth["time_offsets"] = {"us": float(lag)}
+    if registration_prior is not None:
+        _registration_prior(w, np.random.default_rng([seed, 4]), sweep, *registration_prior)
     return w
+
+
+def _registration_prior(w: RigWriter, rng, sweep, sigma_mm, sigma_deg):
+    """Turn the known phantom registration into an unknown with a noisy prior."""
+    edge = next(e for e in w.transforms if e.get("child") == "wires")
+    delta = np.concatenate([rng.normal(size=3) * np.radians(sigma_deg),
+                            rng.normal(size=3) * sigma_mm * MM])
+    R, p = compose(sweep["R_pw"], sweep["p_pw"], *[x[0] for x in se3_exp(delta[None])])
+    del edge["value"]
+    edge["unknown"] = True
+    edge["prior"] = {"value": {"translation": [float(x / MM) for x in p],
+                               "quaternion_wxyz": [float(x) for x in _quat_wxyz(R)]},
+                     "sigma": {"translation": float(sigma_mm), "rotation_deg": float(sigma_deg)}}
+    w.truth["transforms"]["T_phantom_marker_wires"] = _pose_doc(sweep["R_pw"], sweep["p_pw"])
 
 
 def rig_robotic_us(rng, seed, n=160, n_robot=30, camera=False, n_camera=20):

@@ -713,7 +713,7 @@ def _transforms(ctx: _Ctx, root: Path, v) -> list[Edge]:
     if not isinstance(v, list) or not v:
         raise ctx.err("transforms", "a non-empty list of {parent, child, stream|unknown|value}",
                       _got(v))
-    keys = ("parent", "child", "stream", "sigma", "unknown", "value")
+    keys = ("parent", "child", "stream", "sigma", "unknown", "value", "prior")
     edges: list[Edge] = []
     pairs: dict[frozenset, int] = {}
     for i, item in enumerate(v):
@@ -737,6 +737,8 @@ def _transforms(ctx: _Ctx, root: Path, v) -> list[Edge]:
         kind = kinds[0]
         if "sigma" in item and kind != "stream":
             raise ctx.err(f"{path}.sigma", "sigma only on a stream edge")
+        if "prior" in item and not (kind == "unknown" and item["unknown"] is True):
+            raise ctx.err(f"{path}.prior", "a prior only on an unknown: true edge")
         if kind == "stream":
             rel = ctx.string(item["stream"], f"{path}.stream", "a CSV file name")
             sig_tr = sig_rot = 0.0
@@ -759,10 +761,43 @@ def _transforms(ctx: _Ctx, root: Path, v) -> list[Edge]:
             # per_sample: one unknown pose per time, e.g. a hand-held board in each view
             edges.append(Edge(i, parent, child,
                               "unknown" if item["unknown"] is True else "per_sample"))
+            if "prior" in item:
+                edges += _prior_edges(ctx, item["prior"], f"{path}.prior", i, parent, child,
+                                      len(v))
         else:
             R, p = _known_value(ctx, item["value"], f"{path}.value")
             edges.append(Edge(i, parent, child, "known", R=R, p=p))
     return edges
+
+
+#: The time of a prior's single sample: before anything a dataset records, so that the loop
+#: it closes is evaluated alone.
+PRIOR_TIME_S = -1.0e9
+
+
+def _prior_edges(ctx: _Ctx, v, path: str, i: int, parent: str, child: str, n: int) -> list:
+    """``prior: {value: {...}, sigma: {translation, rotation_deg}}`` on an unknown edge (e.g. a
+    phantom registration refined jointly): a measurement of the edge with that noise. Stored as
+    a one-sample stream ``parent -> child@prior`` and a known identity ``child@prior -> child``,
+    which close a cycle with the unknown edge: the engine's pose-loop factor with the stream's
+    noise is then exactly the prior ``Log(T_prior^-1 T)``, no new factor needed."""
+    d = ctx.mapping(v, path, ("value", "sigma"), what="a mapping {value: {...}, sigma: {...}}")
+    R, p = _known_value(ctx, ctx.require(d, "value", path, "the prior pose"), f"{path}.value")
+    sp = f"{path}.sigma"
+    sg = ctx.mapping(ctx.require(d, "sigma", path, "its sigma"), sp,
+                     ("translation", "rotation_deg"),
+                     what="a mapping {translation: L, rotation_deg: D}")
+    sig_tr = ctx.length(ctx.require(sg, "translation", sp, "a length"), f"{sp}.translation",
+                        positive=True)
+    sig_rot = math.radians(ctx.number(ctx.require(sg, "rotation_deg", sp, "degrees"),
+                                      f"{sp}.rotation_deg", positive=True))
+    virtual = f"{child}@prior"
+    stream = Stream(file=f"dataset.yaml ({path})", t=np.array([PRIOR_TIME_S]), R=R[None],
+                    p=np.asarray(p, float)[None], sigma_rotation=sig_rot,
+                    sigma_translation=sig_tr)
+    # indices past the list: the result and the report name only the unknown edge
+    return [Edge(n + 2 * i, parent, virtual, "stream", stream=stream),
+            Edge(n + 2 * i + 1, virtual, child, "known", R=np.eye(3), p=np.zeros(3))]
 
 
 def _image_size(ctx: _Ctx, v, path: str) -> tuple[int, int]:

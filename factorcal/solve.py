@@ -198,6 +198,12 @@ def residual_statistics(problem: Problem, values: dict):
         w = problem.weights[sl].reshape(grp.n, m)[:, 0]
         if grp.kind == "loop":
             label, source = grp.label, "transforms[%d]" % grp.chain[0][0]
+            for i, _ in grp.chain:
+                e = problem.graph.edge(i)
+                if e.kind == "stream" and e.stream.file.startswith("dataset.yaml ("):
+                    # a prior (dataset._prior_edges): named by the unknown edge it constrains
+                    label = f"prior/T_{e.parent}_{e.child.removesuffix('@prior')}"
+                    source = e.stream.file[len("dataset.yaml ("):-1]
             lines = key = np.zeros(grp.n, dtype=int)
         else:
             label, source = names[grp.obs.index], grp.obs.file
