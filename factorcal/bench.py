@@ -449,6 +449,75 @@ def plus_table(res: dict | None) -> list[str]:
     return lines
 
 
+def rendered_twins(workdir: Path, seed: int = 0) -> list[dict]:
+    """Seed 002's three phantoms and seed 004's cross-wire from rendered B-mode frames to a
+    result: render the rig's fiducials (datasets.bmode), segment them with factorcal's own
+    detectors, calibrate, and compare the probe calibration with the truth in its own sigma.
+    The sphere detector is given the true aspect s_u / s_v (as ``detect --sphere --aspect``)."""
+    import gtsam
+
+    from factorcal.datasets.bmode import render_observations
+
+    from .detect_us import detect_folder, write_observation_csv
+    from .detect_wires import detect_frame
+
+    rows = []
+    for rig, kind, kw in (("crosswire_tracked", "crosswire", {"n": 80}),
+                          ("sphere_tracked", "sphere", {}),
+                          ("zphantom_tracked", "wires", {"n": 80}),
+                          ("bxp", "crosswire", {})):
+        d = simulate(rig, Path(workdir) / f"render_{rig}", seed=seed, **kw)
+        truth = yaml.safe_load((d / "truth.yaml").read_text())
+        doc = yaml.safe_load((d / "dataset.yaml").read_text())
+        obs_file = doc["observations"][0]["file"]
+        images = render_observations(d, quiet=True)
+        t0 = time.perf_counter()
+        if kind == "wires":
+            import cv2
+            frames = sorted(images.glob("*.png"), key=lambda f: float(f.stem))
+            lines, found = ["t,u,v,wire"], 0
+            for f in frames:
+                det = detect_frame(cv2.imread(str(f), cv2.IMREAD_GRAYSCALE),
+                                   params=BMODE_WIRE_PARAMS)
+                if det.ok:
+                    found += 1
+                    lines += [f"{f.stem},{u:.4f},{v:.4f},{j}" for j, (u, v) in
+                              enumerate(det.points)]
+            (d / obs_file).write_text("\n".join(lines) + "\n")
+            n_frames = len(frames)
+        else:
+            sp = truth["pixel_spacing"]["us"]
+            params = {"aspect": sp[0] / sp[1]} if kind == "sphere" else None
+            det_rows, summary = detect_folder(images, kind, quiet=True, params=params)
+            write_observation_csv(det_rows, d / obs_file)
+            found, n_frames = summary["found"], summary["frames"]
+        ms = 1e3 * (time.perf_counter() - t0) / max(n_frames, 1)
+        sol = calibrate(d)
+        name = next(n for n, v in sol.problem.variables.items()
+                    if v.kind == "pose" and n.endswith("_image"))
+        M = np.asarray(truth["transforms"][name]["matrix"], float)
+        M[:3, 3] *= MM
+        R, t = sol.values[name]
+        e = gtsam.Pose3.Logmap(gtsam.Pose3(gtsam.Rot3(R), t).between(gtsam.Pose3(M)))
+        z = e / np.sqrt(np.diag(sol.covariance[name]))
+        rows.append({"rig": rig, "frames": n_frames, "found": found, "ms_per_frame": ms,
+                     "unknown": name, "error_translation_mm": float(np.linalg.norm(e[3:]) / MM),
+                     "error_rotation_deg": float(np.degrees(np.linalg.norm(e[:3]))),
+                     "max_abs_z": float(np.abs(z).max())})
+    return rows
+
+
+def rendered_table(rows) -> list[str]:
+    lines = ["## From rendered B-mode frames to result (factorcal's own segmentation)", "",
+             "| twin | frames found | detection ms/frame | unknown | error (trans, rot) | "
+             "max abs error / sigma |", "|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['rig']} | {r['found']}/{r['frames']} | {r['ms_per_frame']:.1f} | "
+                     f"{r['unknown']} | {r['error_translation_mm']:.3f} mm, "
+                     f"{r['error_rotation_deg']:.3f} deg | {r['max_abs_z']:.2f} |")
+    return lines
+
+
 def seed003_table(res: dict) -> list[str]:
     lines = ["## Seed 003's validation on its twin: calibrated from the boards, scored on held-out "
              "touching pointer tips (robot 0.05 mm / 0.01 deg, corners 0.3 px, contact 0.1 mm)",
@@ -605,6 +674,9 @@ def run_bench(quick: bool = False, out_dir: Path | None = None, rigs=None, seeds
         from .validate import dual_robot_touch_comparison
         report["seed003"] = dual_robot_touch_comparison(range(n_seeds), tmp / "seed003")
         say("\n".join(seed003_table(report["seed003"])) + "\n", flush=True)
+        if not quick:
+            report["rendered"] = rendered_twins(tmp / "rendered")
+            say("\n".join(rendered_table(report["rendered"])) + "\n", flush=True)
         report["plus"] = None if quick else plus_recordings(tmp)
         if not quick:
             say("\n".join(plus_table(report["plus"])) + "\n", flush=True)
