@@ -681,6 +681,17 @@ def _hand_camera(rng):
     return R, p
 
 
+def _camera_sees_board(w: RigWriter, K, t, uv, rng):
+    """Sensor ``cam`` (unknown intrinsics, truth K) and its corner observation of ``board``."""
+    w.sensors["cam"] = {"kind": "camera", "frame": "camera", "model": "opencv5",
+                        "intrinsics": "unknown", "image_size": list(CAMERA_SIZE)}
+    w.truth["intrinsics"]["cam"] = {k: (float(v) if k != "dist" else [float(x) for x in v])
+                                    for k, v in K.items()}
+    _board_target(w)
+    w.observation({"sensor": "cam", "target": "board", "sigma_px": CORNER_SIGMA_PX},
+                  "corners.csv", ["t", "corner", "u", "v"], _corner_rows(t, uv, rng))
+
+
 def _board_target(w: RigWriter):
     w.targets["board"] = {"kind": "checkerboard", "frame": "board", "rows": BOARD["rows"],
                           "cols": BOARD["cols"], "square": BOARD["square_mm"]}
@@ -697,13 +708,7 @@ def _camera_part(w: RigWriter, rng, t, n):
     R_bc, t_bc, uv = _camera_views(rng, n, R_bb, p_bb, K, pts)
     w.unknown("flange", "camera", R_fc, p_fc)
     w.unknown("base", "board", R_bb, p_bb)
-    w.sensors["cam"] = {"kind": "camera", "frame": "camera", "model": "opencv5",
-                        "intrinsics": "unknown", "image_size": list(CAMERA_SIZE)}
-    w.truth["intrinsics"]["cam"] = {k: (float(v) if k != "dist" else [float(x) for x in v])
-                                    for k, v in K.items()}
-    _board_target(w)
-    w.observation({"sensor": "cam", "target": "board", "sigma_px": CORNER_SIGMA_PX},
-                  "corners.csv", ["t", "corner", "u", "v"], _corner_rows(t, uv, rng))
+    _camera_sees_board(w, K, t, uv, rng)
     return compose(R_bc, t_bc, *inverse(R_fc, p_fc))
 
 
@@ -728,13 +733,7 @@ def rig_handeye_fixed(rng, seed, n=20):
     w.stream("base", "flange", "robot.csv", t, R_bf, t_bf, ROBOT_SIGMA)
     w.unknown("base", "camera", R_bc, p_bc)
     w.unknown("flange", "board", R_fb, p_fb)
-    w.sensors["cam"] = {"kind": "camera", "frame": "camera", "model": "opencv5",
-                        "intrinsics": "unknown", "image_size": list(CAMERA_SIZE)}
-    w.truth["intrinsics"]["cam"] = {k: (float(v) if k != "dist" else [float(x) for x in v])
-                                    for k, v in K.items()}
-    _board_target(w)
-    w.observation({"sensor": "cam", "target": "board", "sigma_px": CORNER_SIGMA_PX},
-                  "corners.csv", ["t", "corner", "u", "v"], _corner_rows(t, uv, rng))
+    _camera_sees_board(w, K, t, uv, rng)
     return w
 
 
@@ -751,13 +750,7 @@ def rig_handeye(rng, seed, n=20, motion="free"):
     w.stream("base", "flange", "robot.csv", t, R_bf, t_bf, ROBOT_SIGMA)
     w.unknown("flange", "camera", R_fc, p_fc)
     w.unknown("base", "board", R_bb, p_bb)
-    w.sensors["cam"] = {"kind": "camera", "frame": "camera", "model": "opencv5",
-                        "intrinsics": "unknown", "image_size": list(CAMERA_SIZE)}
-    w.truth["intrinsics"]["cam"] = {k: (float(v) if k != "dist" else [float(x) for x in v])
-                                    for k, v in K.items()}
-    _board_target(w)
-    w.observation({"sensor": "cam", "target": "board", "sigma_px": CORNER_SIGMA_PX},
-                  "corners.csv", ["t", "corner", "u", "v"], _corner_rows(t, uv, rng))
+    _camera_sees_board(w, K, t, uv, rng)
     return w
 
 

@@ -363,6 +363,7 @@ def _nwire(doc: dict) -> dict:
 def _plus_result(res_dir: Path, version: str) -> dict:
     """Our result document with Image -> Probe replaced by PLUS's published matrix (scale
     inside: column norms = spacing, nearest rotation by SVD)."""
+    from .plus import PLUS_IMAGE_TO_PROBE
     from .validate import load_result
 
     doc = load_result(res_dir)
@@ -391,15 +392,6 @@ def _decompose(M):
     return R, M[:3, 3], spacing
 
 
-#: PLUS's own Image -> Probe on these recordings (shared/data/README.md; scale inside, mm/px)
-PLUS_IMAGE_TO_PROBE = {
-    "1.2": [[0.00183186, 0.0729281, -0.0100928, 11.1551],
-            [-0.0777188, 0.00280788, 0.00822424, 45.9713],
-            [0.008793, 0.00953226, 0.0747944, -7.35909]],
-    "2.0": [[-0.000519165, 0.0744587, 0.000837223, 11.2137],
-            [-0.0803067, -6.68987e-05, 0.00174527, 48.4162],
-            [0.00181709, -0.000804192, 0.0773718, -0.398993]],
-}
 
 
 def _std_of(sol) -> dict:
