@@ -15,7 +15,6 @@ detection <= 2 ms/frame; a 3,000-frame joint solve with marginals <= 1 s; growth
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import platform
@@ -32,7 +31,7 @@ from factorcal.datasets.rigs import RIGS, simulate
 from .dataset import load_dataset
 from .engine import make_factor, write_values
 from .files import write_atomic
-from .montecarlo import MM, nees, nees_band, variable_error
+from .montecarlo import MM, nees, nees_band, pose_error, truth_matrix, variable_error
 from .solve import calibrate
 
 #: the real recordings (shared/data beside the checkout); FACTORCAL_DATA overrides
@@ -105,12 +104,10 @@ def baseline_methods(rig: str) -> dict:
     return dict(BASELINES.get(rig, {}))
 
 
-def _pose_error(est, truth_doc) -> np.ndarray:
-    M = np.asarray(truth_doc["matrix"], float)
-    M[:3, 3] *= MM
+def _baseline_error(est, truth: dict, name: str) -> np.ndarray:
+    """A baseline's estimate (4x4, m, or (R, t)) against the truth: T_true = T_est * Exp(e)."""
     R, t = est if isinstance(est, tuple) else (np.asarray(est)[:3, :3], np.asarray(est)[:3, 3])
-    T = gtsam.Pose3(gtsam.Rot3(np.asarray(R)), np.asarray(t, float).reshape(3))
-    return gtsam.Pose3.Logmap(T.between(gtsam.Pose3(M)))
+    return pose_error(np.asarray(R), np.asarray(t, float).reshape(3), truth_matrix(truth, name))
 
 
 def accuracy(rig: str, seeds, workdir: Path, progress=None) -> dict:
@@ -140,7 +137,7 @@ def accuracy(rig: str, seeds, workdir: Path, progress=None) -> dict:
             for var, est in found.items():
                 if var in per and var in truth["transforms"]:
                     per[var]["err"].setdefault(name, []).append(
-                        _pose_error(est, truth["transforms"][var]))
+                        _baseline_error(est, truth, var))
         if progress:
             progress.update(1)
     failures = per.pop("_failures", [])
@@ -362,7 +359,8 @@ def _nwire(doc: dict) -> dict:
 
 def _plus_result(res_dir: Path, version: str) -> dict:
     """Our result document with Image -> Probe replaced by PLUS's published matrix (scale
-    inside: column norms = spacing, nearest rotation by SVD)."""
+    inside: column norms = spacing, the polar rotation, baselines_us.decompose_scaled)."""
+    from .baselines_us import decompose_scaled
     from .plus import PLUS_IMAGE_TO_PROBE
     from .validate import load_result
 
@@ -370,7 +368,7 @@ def _plus_result(res_dir: Path, version: str) -> dict:
     M = np.eye(4)
     M[:3, :] = np.asarray(PLUS_IMAGE_TO_PROBE[version])
     (name,) = [k for k in doc["transforms"] if k.endswith("_image")]
-    R, t, spacing = _decompose(M)
+    R, t, spacing = decompose_scaled(M[:3])
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = R, t
     doc["transforms"][name] = {**doc["transforms"][name], "matrix": T.tolist(),
@@ -378,18 +376,6 @@ def _plus_result(res_dir: Path, version: str) -> dict:
     (sensor,) = doc["pixel_spacing"]
     doc["pixel_spacing"][sensor] = {**doc["pixel_spacing"][sensor], "value": list(spacing)}
     return doc
-
-
-def _decompose(M):
-    A = M[:3, :3]
-    spacing = np.linalg.norm(A, axis=0)[:2]
-    B = A.copy()
-    B[:, 0] /= spacing[0]
-    B[:, 1] /= spacing[1]
-    B[:, 2] = np.cross(B[:, 0], B[:, 1])
-    U, _, Vt = np.linalg.svd(B)
-    R = U @ np.diag([1, 1, np.linalg.det(U @ Vt)]) @ Vt
-    return R, M[:3, 3], spacing
 
 
 
@@ -446,8 +432,6 @@ def rendered_twins(workdir: Path, seed: int = 0) -> list[dict]:
     result: render the rig's fiducials (datasets.bmode), segment them with factorcal's own
     detectors, calibrate, and compare the probe calibration with the truth in its own sigma.
     The sphere detector is given the true aspect s_u / s_v (as ``detect --sphere --aspect``)."""
-    import gtsam
-
     from factorcal.datasets.bmode import render_observations
 
     from .detect_us import detect_folder, write_observation_csv
@@ -487,10 +471,7 @@ def rendered_twins(workdir: Path, seed: int = 0) -> list[dict]:
         sol = calibrate(d)
         name = next(n for n, v in sol.problem.variables.items()
                     if v.kind == "pose" and n.endswith("_image"))
-        M = np.asarray(truth["transforms"][name]["matrix"], float)
-        M[:3, 3] *= MM
-        R, t = sol.values[name]
-        e = gtsam.Pose3.Logmap(gtsam.Pose3(gtsam.Rot3(R), t).between(gtsam.Pose3(M)))
+        e = pose_error(*sol.values[name], truth_matrix(truth, name))
         z = e / np.sqrt(np.diag(sol.covariance[name]))
         rows.append({"rig": rig, "frames": n_frames, "found": found, "ms_per_frame": ms,
                      "unknown": name, "error_translation_mm": float(np.linalg.norm(e[3:]) / MM),
