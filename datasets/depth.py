@@ -38,9 +38,9 @@ from factorcal import depth_icp
 from factorcal.dataset import COV_COLUMNS
 from factorcal.lie import compose, inverse, to_matrix
 
-from .rigs import (BOARD, CORNER_SIGMA_PX, MM, ROBOT_SIGMA, RigWriter, _board_points,
-                   _board_target, _camera_intrinsics, _camera_views, _corner_rows, _hand_camera,
-                   _quat_wxyz, _rot)
+from .rigs import (BOARD, CORNER_SIGMA_PX, MM, ROBOT_SIGMA, RigWriter, _add_touch_parts,
+                   _board_points, _board_target, _camera_intrinsics, _camera_views, _corner_rows,
+                   _hand_camera, _quat_wxyz, _touch_poses)
 
 #: Depth image size and focal length (pixels): small images keep ICP fast (~60 deg across).
 DEPTH_SIZE = (160, 120)
@@ -273,25 +273,15 @@ def rig_dual_robot_depth(rng, seed, n=8, depth_sigma_1m=DEPTH_SIGMA_1M,
                           ["t", "corner", "u", "v"], _corner_rows(t_board, uv, rng))
         _board_target(w)
         tip1, tip2 = np.array([0.0, 0.0, 0.10]), np.array([0.0, 0.0, 0.12])
-        contact = SCENE_CENTRE + np.array([0.0, 0.0, 0.25]) + rng.uniform(-0.2, 0.2, (n_touch, 3))
-        R_nom = Rotation.from_euler("y", 90, degrees=True).as_matrix()
-        R1 = np.stack([R_nom @ _rot(rng, 30) for _ in range(n_touch)])
-        p1 = contact - np.einsum("nij,j->ni", R1, tip1)
-        c2 = contact @ R_b2b1.T + p_b2b1
-        R2 = np.stack([R_nom @ _rot(rng, 30) for _ in range(n_touch)])
         contact_sigma_mm = 0.1
-        p2 = c2 - np.einsum("nij,j->ni", R2, tip2) + rng.normal(size=(n_touch, 3)) * \
-            contact_sigma_mm * MM
+        (R1, p1), (R2, p2) = _touch_poses(rng, n_touch, *inverse(R_b2b1, p_b2b1), tip1, tip2,
+                                          contact_sigma_mm * MM,
+                                          centre=SCENE_CENTRE + np.array([0.0, 0.0, 0.25]))
         extra_R[0].append(R1)
         extra_p[0].append(p1)
         extra_R[1].append(R2)
         extra_p[1].append(p2)
-        w.sensors["pointer1"] = {"kind": "pointer", "frame": "flange1",
-                                 "tip": [float(x / MM) for x in tip1]}
-        w.targets["tip2"] = {"kind": "point", "frame": "flange2",
-                             "position": [float(x / MM) for x in tip2]}
-        w.observation({"sensor": "pointer1", "target": "tip2", "sigma": contact_sigma_mm},
-                      "touches.csv", ["t"], [[f"{ti:.6f}"] for ti in t_touch])
+        _add_touch_parts(w, t_touch, tip1, tip2, contact_sigma_mm)
     # --- the robots' streams: the pair poses (kinematics measured above), then the others
     for k in range(2):
         R_true = np.concatenate([compose(R_bc[k], p_bc[k], *inverse(*hand[k]))[0]] + extra_R[k])

@@ -237,6 +237,19 @@ def _tracker_scene(rng):
     return R, p
 
 
+def _tracked_probe_and_phantom(w: RigWriter, t, R_ti, t_ti, R_mi, p_mi, R_tp, p_tp, spacing):
+    """Seed 002's tracked cell at times t: the probe marker (image poses T_tracker_image through
+    the unknown T_probe_marker_image) and the still phantom marker, both by the tracker; the
+    ultrasound sensor with its unknown spacing."""
+    n = len(t)
+    R_tm, t_tm = compose(R_ti, t_ti, *inverse(R_mi, p_mi))
+    w.stream("tracker", "probe_marker", "tracker_probe.csv", t, R_tm, t_tm, TRACKER_SIGMA)
+    w.stream("tracker", "phantom_marker", "tracker_phantom.csv", t,
+             np.broadcast_to(R_tp, (n, 3, 3)), np.broadcast_to(p_tp, (n, 3)), TRACKER_SIGMA)
+    w.unknown("probe_marker", "image", R_mi, p_mi)
+    _us_sensor(w, spacing)
+
+
 def rig_crosswire_tracked(rng, seed, n=160):
     w = RigWriter("crosswire_tracked", seed, rng)
     spacing = np.array(US_SPACING_MM) * MM
@@ -247,13 +260,8 @@ def rig_crosswire_tracked(rng, seed, n=160):
     # Probe looks along the phantom's -z (into the water tank): depth axis = phantom -z.
     R_nominal = R_tp @ np.column_stack([[1, 0, 0], [0, 0, -1], [0, 1, 0]]).astype(float)
     R_ti, t_ti, uv = _point_views(rng, n, p_tracker_cross, R_nominal, spacing, 20.0)
-    R_tm, t_tm = compose(R_ti, t_ti, *inverse(R_mi, p_mi))
     t = np.arange(n) / 30.0
-    w.stream("tracker", "probe_marker", "tracker_probe.csv", t, R_tm, t_tm, TRACKER_SIGMA)
-    w.stream("tracker", "phantom_marker", "tracker_phantom.csv", t,
-             np.broadcast_to(R_tp, (n, 3, 3)), np.broadcast_to(p_tp, (n, 3)), TRACKER_SIGMA)
-    w.unknown("probe_marker", "image", R_mi, p_mi)
-    _us_sensor(w, spacing)
+    _tracked_probe_and_phantom(w, t, R_ti, t_ti, R_mi, p_mi, R_tp, p_tp, spacing)
     w.targets["cross"] = {"kind": "point", "frame": "phantom_marker",
                           "position": [float(x / MM) for x in p_phantom_cross]}
     w.observation({"sensor": "us", "target": "cross", "sigma_px": US_SIGMA_PX,
@@ -331,13 +339,8 @@ def rig_sphere_tracked(rng, seed, frames_per_motion=30):
     R_nominal = R_tp @ np.column_stack([[1, 0, 0], [0, 0, -1], [0, 1, 0]]).astype(float)
     R_ti, t_ti, uvr = _sphere_sweep(rng, frames_per_motion, p_tracker_centre, R_nominal, spacing)
     n = len(R_ti)
-    R_tm, t_tm = compose(R_ti, t_ti, *inverse(R_mi, p_mi))
     t = np.arange(n) / 30.0
-    w.stream("tracker", "probe_marker", "tracker_probe.csv", t, R_tm, t_tm, TRACKER_SIGMA)
-    w.stream("tracker", "phantom_marker", "tracker_phantom.csv", t,
-             np.broadcast_to(R_tp, (n, 3, 3)), np.broadcast_to(p_tp, (n, 3)), TRACKER_SIGMA)
-    w.unknown("probe_marker", "image", R_mi, p_mi)
-    _us_sensor(w, spacing)
+    _tracked_probe_and_phantom(w, t, R_ti, t_ti, R_mi, p_mi, R_tp, p_tp, spacing)
     w.targets["sphere"] = {"kind": "sphere", "frame": "phantom_marker",
                            "radius": SPHERE_RADIUS_MM}
     w.truth["points"]["sphere"] = [float(x / MM) for x in p_phantom_centre]
@@ -773,11 +776,12 @@ def rig_camera_intrinsics(rng, seed, n=15):
     return w
 
 
-def _touch_poses(rng, n, R_b1b2, p_b1b2, tip1, tip2, contact_sigma_m):
-    """Seed 003's touching pointer tips: n contact points over the shared workspace, each
-    robot's flange pose that puts its tip there (approaching from its side, tilted up to
-    30 deg), robot 2's off by the contact tolerance."""
-    p_b1_contact = np.array([0.6, 0.0, 0.3]) + rng.uniform(-0.2, 0.2, size=(n, 3))
+def _touch_poses(rng, n, R_b1b2, p_b1b2, tip1, tip2, contact_sigma_m,
+                 centre=(0.6, 0.0, 0.3)):
+    """Seed 003's touching pointer tips: n contact points within 0.2 m of ``centre`` (robot 1's
+    base), each robot's flange pose that puts its tip there (approaching from its side, tilted
+    up to 30 deg), robot 2's off by the contact tolerance."""
+    p_b1_contact = np.asarray(centre, float) + rng.uniform(-0.2, 0.2, size=(n, 3))
     R_b1f1 = np.stack([Rotation.from_euler("y", 90, degrees=True).as_matrix() @ _rot(rng, 30)
                        for _ in range(n)])
     t_b1f1 = p_b1_contact - np.einsum("nij,j->ni", R_b1f1, tip1)
