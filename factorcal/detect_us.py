@@ -41,6 +41,7 @@ import time
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -173,19 +174,42 @@ def _paraboloid_vertex(img: np.ndarray, mask: np.ndarray, pu: int, pv: int,
     return float(pu + du), float(pv + dv)
 
 
-def detect_crosswire_full(image: np.ndarray, params: dict | None = None) -> Detection:
-    """The cross-wire echo of one frame (uint8, H x W): a :class:`Detection`."""
-    p = _params(CROSSWIRE_PARAMS, params)
+class _Segmented(NamedTuple):
+    img: np.ndarray  # the frame, float32 grey
+    blur: np.ndarray
+    bg: float  # the frame's background level
+    snr: float  # (brightest blurred pixel - bg) / the background's spread
+    contrast: float  # brightest blurred pixel - bg
+    thr: float  # the segmentation threshold
+    mask: np.ndarray  # the closed binary mask above thr
+
+
+def _segment(image, p: dict, what: str):
+    """Seed 002's first steps, shared by the detectors: Gaussian blur, the frame's own
+    background and spread, the echo test, threshold at ``segment_fraction`` of the contrast and
+    morphological closing. A :class:`_Segmented`, or a rejected :class:`Detection` when nothing
+    stands above the speckle."""
     img = _grey(image).astype(np.float32)
     blur = cv2.GaussianBlur(img, (0, 0), p["blur_sigma"])
     bg, spread = _background(blur)
     peak = float(blur.max())
     snr = (peak - bg) / spread
     if snr < p["min_snr"]:
-        return Detection(False, f"no echo: peak {snr:.1f} background spreads above it")
+        return Detection(False, f"no {what}: peak {snr:.1f} background spreads above it")
     contrast = peak - bg
     thr = bg + p["segment_fraction"] * contrast
-    mask = _closed_mask(blur, thr, p["close_radius"])
+    return _Segmented(img, blur, bg, snr, contrast, thr,
+                      _closed_mask(blur, thr, p["close_radius"]))
+
+
+def detect_crosswire_full(image: np.ndarray, params: dict | None = None) -> Detection:
+    """The cross-wire echo of one frame (uint8, H x W): a :class:`Detection`."""
+    p = _params(CROSSWIRE_PARAMS, params)
+    seg = _segment(image, p, "echo")
+    if isinstance(seg, Detection):
+        return seg
+    img, blur, bg, snr = seg.img, seg.blur, seg.bg, seg.snr
+    contrast, mask = seg.contrast, seg.mask
     n, labels, stats, cents = cv2.connectedComponentsWithStats(mask, connectivity=8)
     comps = []
     for i in range(1, n):
@@ -314,16 +338,10 @@ def detect_sphere_full(image: np.ndarray, params: dict | None = None) -> Detecti
     """The sphere section of one frame (uint8, H x W): a :class:`Detection` with the circle's
     centre (u, v) and radius r along u (px)."""
     p = _params(SPHERE_PARAMS, params)
-    img = _grey(image).astype(np.float32)
-    blur = cv2.GaussianBlur(img, (0, 0), p["blur_sigma"])
-    bg, spread = _background(blur)
-    peak = float(blur.max())
-    snr = (peak - bg) / spread
-    if snr < p["min_snr"]:
-        return Detection(False, f"no arc: peak {snr:.1f} background spreads above it")
-    contrast = peak - bg
-    thr = bg + p["segment_fraction"] * contrast
-    mask = _closed_mask(blur, thr, p["close_radius"])
+    seg = _segment(image, p, "arc")
+    if isinstance(seg, Detection):
+        return seg
+    blur, bg, snr, contrast, thr, mask = seg.blur, seg.bg, seg.snr, seg.contrast, seg.thr, seg.mask
     n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
     strength = np.zeros(n)
     for i in range(1, n):
