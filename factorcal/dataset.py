@@ -130,6 +130,9 @@ class Stream:
     #: (N, 6, 6) per-sample covariance of delta (GTSAM order: rotation rad, translation m), SI;
     #: None when the stream's noise is the diagonal ``sigma`` above (see ``COV_COLUMNS``)
     cov: np.ndarray | None = None
+    #: for the one-sample stream that carries an unknown edge's ``prior:``: that edge's name
+    #: ``T_parent_child`` (see _prior_edges); None for a measured stream
+    prior_of: str | None = None
 
 
 @dataclass
@@ -794,7 +797,7 @@ def _prior_edges(ctx: _Ctx, v, path: str, i: int, parent: str, child: str, n: in
     virtual = f"{child}@prior"
     stream = Stream(file=f"dataset.yaml ({path})", t=np.array([PRIOR_TIME_S]), R=R[None],
                     p=np.asarray(p, float)[None], sigma_rotation=sig_rot,
-                    sigma_translation=sig_tr)
+                    sigma_translation=sig_tr, prior_of=f"T_{parent}_{child}")
     # indices past the list: the result and the report name only the unknown edge
     return [Edge(n + 2 * i, parent, virtual, "stream", stream=stream),
             Edge(n + 2 * i + 1, virtual, child, "known", R=np.eye(3), p=np.zeros(3))]

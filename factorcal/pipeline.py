@@ -28,7 +28,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-import numpy as np
 import yaml
 
 from .errors import Finding, InputError
@@ -64,16 +63,6 @@ def png_frames(folder: Path) -> list[tuple[str, Path]]:
     return sorted(frames, key=lambda f: float(f[0]))
 
 
-def _read_grey(path: Path) -> np.ndarray:
-    import cv2
-
-    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-    if img is None:
-        raise InputError(str(path), "image", "an image file OpenCV can read",
-                         Finding("a file it cannot decode"))
-    return img
-
-
 def _csv_text(header: list[str], rows: list) -> str:
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
@@ -88,7 +77,7 @@ def detect_board_observation(job: DetectionJob) -> dict:
     the whole board is not found is skipped and counted."""
     from tqdm import tqdm
 
-    from .detect_board import detect_chessboard
+    from .detect_board import detect_chessboard, read_grey
 
     if job.images.is_file():
         raise InputError("dataset.yaml", "images", "a folder of camera images named by "
@@ -99,7 +88,7 @@ def detect_board_observation(job: DetectionJob) -> dict:
     frames = png_frames(job.images)
     for t_text, path in tqdm(frames, desc="detect board", unit="image", leave=False,
                              disable=not job.progress):
-        corners = detect_chessboard(_read_grey(path), rows_n, cols_n)
+        corners = detect_chessboard(read_grey(path), rows_n, cols_n)
         if corners is None:
             skipped.append(path.name)
             continue
@@ -125,6 +114,8 @@ def detect_wires_observation(job: DetectionJob) -> dict:
                 "reasons": summary.get("reasons", {})}
     from tqdm import tqdm
 
+    from .detect_board import read_grey
+
     n_wires = len(job.target.get("wires") or [])
     if n_wires == 0 or n_wires % 3:
         raise InputError("dataset.yaml", f"targets.{e['target']}.wires",
@@ -133,7 +124,7 @@ def detect_wires_observation(job: DetectionJob) -> dict:
     rows, found, frames = [], 0, png_frames(job.images)
     for t_text, path in tqdm(frames, desc="detect wires", unit="frame", leave=False,
                              disable=not job.progress):
-        det = detect_frame(_read_grey(path), n_wires // 3)
+        det = detect_frame(read_grey(path), n_wires // 3)
         if det.ok:
             found += 1
             rows += [[t_text, f"{u:.3f}", f"{v:.3f}", j] for j, (u, v) in enumerate(det.points)]

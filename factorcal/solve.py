@@ -200,9 +200,9 @@ def residual_statistics(problem: Problem, values: dict):
             label, source = grp.label, "transforms[%d]" % grp.chain[0][0]
             for i, _ in grp.chain:
                 e = problem.graph.edge(i)
-                if e.kind == "stream" and e.stream.file.startswith("dataset.yaml ("):
+                if e.kind == "stream" and e.stream.prior_of:
                     # a prior (dataset._prior_edges): named by the unknown edge it constrains
-                    label = f"prior/T_{e.parent}_{e.child.removesuffix('@prior')}"
+                    label = f"prior/{e.stream.prior_of}"
                     source = e.stream.file[len("dataset.yaml ("):-1]
             lines = key = np.zeros(grp.n, dtype=int)
         else:

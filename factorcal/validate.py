@@ -58,6 +58,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .dataset import UNIT_SCALE
 from .errors import Finding, InputError
 from .lie import compose, inverse, so3_log
 
@@ -72,7 +73,6 @@ PARALLEL_SIN_MAX = 1e-6
 ON_WIRE_TOL_M = 1e-6
 #: A rotation matrix read from result.yaml may be off orthonormal by this much.
 ROT_ORTHO_TOL = 1e-6
-UNIT_SCALE = {"mm": 1e-3, "m": 1.0}
 
 
 # ================================================================================================
