@@ -1430,10 +1430,10 @@ def _check_quaternion_order(edges: list[Edge], columns: dict[str, list[str]]) ->
     lo, hi = np.radians(QUAT_CHECK_ANGLE_DEG)
     for a, b in _loop_pairs(edges):
         ta, tb = a.stream.t, b.stream.t
-        k = np.clip(np.searchsorted(tb, ta), 1, len(tb) - 1)
-        k = np.where(np.abs(tb[k - 1] - ta) < np.abs(tb[k] - ta), k - 1, k)
-        same = np.abs(tb[k] - ta) <= 1e-6  # common times, as observations match samples
-        ia, ib = np.flatnonzero(same), k[same]
+        from factorcal.frames import matched_sample
+
+        k = matched_sample(tb, ta)  # common times, as observations match samples
+        ia, ib = np.flatnonzero(k >= 0), k[k >= 0]
         if len(ia) < 3:
             continue
         pick = np.unique(np.linspace(0, len(ia) - 1, min(QUAT_CHECK_SAMPLES, len(ia))).astype(int))

@@ -1001,7 +1001,7 @@ def target_poses(ds, sensor: str, target: str, times) -> tuple[np.ndarray, np.nd
     """``T_target_x`` at each time (nearest stream samples; SI), x the frame that holds the
     sensor's image through the one unknown edge of the chain target -> image; ValueError when
     the chain is not of that form (a second unknown on it, or none)."""
-    from factorcal.frames import FrameGraph
+    from factorcal.frames import FrameGraph, nearest_sample
     from factorcal.lie import compose, inverse
 
     graph = FrameGraph(ds.edges)
@@ -1017,11 +1017,7 @@ def target_poses(ds, sensor: str, target: str, times) -> tuple[np.ndarray, np.nd
     for i, forward in steps:
         e = graph.edge(i)
         if e.kind == "stream":
-            ts = e.stream.t
-            k = np.clip(np.searchsorted(ts, times), 1, max(len(ts) - 1, 1))
-            k = np.where(np.abs(ts[k - 1] - times) <= np.abs(ts[np.minimum(k, len(ts) - 1)]
-                                                           - times), k - 1, k)
-            k = np.clip(k, 0, len(ts) - 1)
+            k = nearest_sample(e.stream.t, times)
             Rs, ps = e.stream.R[k], e.stream.p[k]
         elif e.kind == "known":
             Rs = np.broadcast_to(e.R, (len(times), 3, 3))
@@ -1037,15 +1033,22 @@ def target_poses(ds, sensor: str, target: str, times) -> tuple[np.ndarray, np.nd
 def tracking_chooser(load, sensor: str, target: str, times, margin: float = 3.0):
     """A ``choose_by_tracking`` for :func:`label_sequence` over frames at ``times``: loads the
     dataset (``load()``) only when asked, and returns :func:`tracking_choice`'s answer on the
-    frames' poses ((None, None) where the dataset's chain does not have the form it needs)."""
+    frames' poses ((None, None) where the dataset's chain does not have the form it needs).
+    The dataset is loaded once for the frames with lines (label_sequence may ask twice)."""
+    loaded: dict = {}
 
     def choose(labellings, dets):
-        try:
-            ds = load()
-            R, p = target_poses(ds, sensor, target, [t for t, d in zip(times, dets)
-                                                     if d.lines is not None])
-        except (InputError, ValueError):
+        with_lines = tuple(d.lines is not None for d in dets)
+        if with_lines not in loaded:
+            try:
+                ds = load()
+                loaded[with_lines] = (ds, *target_poses(
+                    ds, sensor, target, [t for t, ok in zip(times, with_lines) if ok]))
+            except (InputError, ValueError):
+                loaded[with_lines] = None
+        if loaded[with_lines] is None:
             return None, None
+        ds, R, p = loaded[with_lines]
         return tracking_choice(labellings, dets, R, p, ds.targets[target].wires, margin=margin)
 
     return choose

@@ -41,6 +41,25 @@ class Topology:
     cycles: tuple[Chain, ...]  # each closes at the child frame of its first (stream) edge
 
 
+def nearest_sample(ts: np.ndarray, t) -> np.ndarray:
+    """Index of the sample of the sorted times ``ts`` (non-empty) nearest each time t (the
+    earlier one on a tie)."""
+    t = np.atleast_1d(np.asarray(t, dtype=float))
+    i = np.clip(np.searchsorted(ts, t), 1, max(len(ts) - 1, 1))
+    i0 = np.clip(i - 1, 0, len(ts) - 1)
+    i1 = np.clip(i, 0, len(ts) - 1)
+    return np.where(np.abs(ts[i0] - t) <= np.abs(ts[i1] - t), i0, i1)
+
+
+def matched_sample(ts: np.ndarray, t) -> np.ndarray:
+    """:func:`nearest_sample`, -1 where it is not within TIME_MATCH_TOL_S (the same time)."""
+    t = np.atleast_1d(np.asarray(t, dtype=float))
+    if len(ts) == 0:
+        return np.full(t.shape, -1)
+    pick = nearest_sample(ts, t)
+    return np.where(np.abs(ts[pick] - t) <= TIME_MATCH_TOL_S, pick, -1)
+
+
 class FrameGraph:
     def __init__(self, edges):
         self.edges = list(edges)
@@ -60,15 +79,7 @@ class FrameGraph:
     # --- time matching -----------------------------------------------------------------------
     def sample_index(self, edge_index: int, t: np.ndarray) -> np.ndarray:
         """Index of each time's sample in a stream, -1 where the stream has none within tol."""
-        ts = self._by_index[edge_index].stream.t
-        t = np.atleast_1d(np.asarray(t, dtype=float))
-        if len(ts) == 0:
-            return np.full(t.shape, -1)
-        i = np.clip(np.searchsorted(ts, t), 1, max(len(ts) - 1, 1))
-        i0 = np.clip(i - 1, 0, len(ts) - 1)
-        i1 = np.clip(i, 0, len(ts) - 1)
-        pick = np.where(np.abs(ts[i0] - t) <= np.abs(ts[i1] - t), i0, i1)
-        return np.where(np.abs(ts[pick] - t) <= TIME_MATCH_TOL_S, pick, -1)
+        return matched_sample(self._by_index[edge_index].stream.t, t)
 
     def bracket(self, edge_index: int, s: np.ndarray):
         """For stream times s (n,): the interval k (n,) with ``t_k <= s <= t_{k+1}`` (clipped

@@ -20,6 +20,10 @@ import numpy as np
 
 from factorcal.lie import adjoint
 
+#: A pixel spacing (m/px) below this is not a scanner (real ones are ~1e-5 to 1e-3) and 1/s would
+#: blow up: the ultrasound factors' rows are then invalid.
+MIN_SPACING_M_PER_PX = 1e-12
+
 
 def transform(R: np.ndarray, t: np.ndarray, p: np.ndarray) -> np.ndarray:
     """``q = R p + t`` for points p (N, 3); R (3, 3) or (N, 3, 3), t (3,) or (N, 3)."""
@@ -59,3 +63,13 @@ def finite_rows(*arrays) -> np.ndarray:
         f = np.isfinite(a).reshape(a.shape[0], -1).all(axis=1)
         ok = f if ok is None else ok & f
     return ok
+
+
+def usable_spacing(spacing) -> tuple[bool, float, float]:
+    """(ok, s_u, s_v) of a pixel spacing (2,) m/px: ok when both are finite and at least
+    MIN_SPACING_M_PER_PX; otherwise (False, 1, 1), stand-ins that keep the arithmetic
+    warning-free while every row is marked invalid."""
+    spacing = np.asarray(spacing, dtype=float)
+    ok = bool(np.all(np.isfinite(spacing)) and np.all(spacing >= MIN_SPACING_M_PER_PX))
+    s_u, s_v = spacing if ok else (1.0, 1.0)
+    return ok, s_u, s_v

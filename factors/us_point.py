@@ -54,8 +54,8 @@ RESIDUAL_DIM = 3
 TARGET_POINTS = ()
 #: Parameters that are points of the target frame: the engine moves them into the image frame.
 POINT_PARAMETERS = ("point",)
-# A spacing below this (m/px) is not a scanner (real ones are ~1e-5 to 1e-3) and 1/s would blow up.
-MIN_SPACING_M_PER_PX = 1e-12
+#: factors._geometry's (shared by the ultrasound factors)
+MIN_SPACING_M_PER_PX = _geometry.MIN_SPACING_M_PER_PX
 # Degenerate rows: 1000 px in-plane (beyond any image), 1 m out of plane (1000 beam widths).
 DEGENERATE_RESIDUAL = np.array([1.0e3, 1.0e3, 1.0])
 
@@ -95,14 +95,12 @@ def measure(q: dict, data: dict, params: dict, want_jacobian: bool = True):
     2)}`` (empty without Jacobians); valid (N,).
     """
     qp, uv = q["point"], data["uv"]
-    spacing = np.asarray(params["spacing"], dtype=float)
     n = len(uv)
-    spacing_ok = bool(np.all(np.isfinite(spacing)) and np.all(spacing >= MIN_SPACING_M_PER_PX))
+    spacing_ok, s_u, s_v = _geometry.usable_spacing(params["spacing"])
     valid = _geometry.finite_rows(qp, uv) & spacing_ok
     if not valid.all():  # stand-ins so the arithmetic stays warning-free; overwritten below
         qp = np.where(valid[:, None], qp, 0.0)
         uv = np.where(valid[:, None], uv, 0.0)
-    s_u, s_v = spacing if spacing_ok else (1.0, 1.0)
     inv_scale = np.array([1.0 / s_u, 1.0 / s_v, 1.0])  # metres -> [px, px, m]
     r = qp * inv_scale
     r[:, :2] -= uv

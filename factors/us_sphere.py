@@ -78,8 +78,8 @@ POINT_PARAMETERS = ("point",)
 #: The tangent continuation starts where the predicted circle radius falls to this share of the
 #: sphere radius (slope there z_c / f_c ~ 50: steep enough to be a wall, finite for LM).
 POLE_RADIUS_FRACTION = 0.02
-# A spacing below this (m/px) is not a scanner (real ones are ~1e-5 to 1e-3) and 1/s would blow up.
-MIN_SPACING_M_PER_PX = 1e-12
+#: factors._geometry's (shared by the ultrasound factors)
+MIN_SPACING_M_PER_PX = _geometry.MIN_SPACING_M_PER_PX
 # Degenerate rows: 1000 px per component, beyond any image.
 DEGENERATE_RESIDUAL = np.array([1.0e3, 1.0e3, 1.0e3])
 
@@ -142,16 +142,14 @@ def measure(q: dict, data: dict, params: dict, want_jacobian: bool = True):
     """
     qp, uvr = q["point"], data["uvr"]
     sphere_radius = float(data["sphere_radius"])
-    spacing = np.asarray(params["spacing"], dtype=float)
     n = len(uvr)
     if not (np.isfinite(sphere_radius) and sphere_radius > 0):
         raise ValueError(f"us_sphere.residual: sphere_radius must be > 0, got {sphere_radius}")
-    spacing_ok = bool(np.all(np.isfinite(spacing)) and np.all(spacing >= MIN_SPACING_M_PER_PX))
+    spacing_ok, s_u, s_v = _geometry.usable_spacing(params["spacing"])
     valid = _geometry.finite_rows(qp, uvr) & spacing_ok
     if not valid.all():  # stand-ins so the arithmetic stays warning-free; overwritten below
         qp = np.where(valid[:, None], qp, 0.0)
         uvr = np.where(valid[:, None], uvr, 0.0)
-    s_u, s_v = spacing if spacing_ok else (1.0, 1.0)
     f, df, inside = cut_radius(qp[:, 2], sphere_radius)
     r = np.column_stack([qp[:, 0] / s_u, qp[:, 1] / s_v, f / s_u]) - uvr
     r[~valid] = DEGENERATE_RESIDUAL

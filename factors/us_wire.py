@@ -59,8 +59,8 @@ POINT_PARAMETERS = ()
 # row carries no usable information, and lam = a'_z / D would soon overflow. Real phantom wires
 # cross the plane at tens of degrees (sin ~ 0.3-1), so this never rejects a real observation.
 WIRE_PARALLEL_SIN_MIN = 1e-6
-# A spacing below this (m/px) is not a scanner (real ones are ~1e-5 to 1e-3) and 1/s would blow up.
-MIN_SPACING_M_PER_PX = 1e-12
+#: factors._geometry's (shared by the ultrasound factors)
+MIN_SPACING_M_PER_PX = _geometry.MIN_SPACING_M_PER_PX
 # Degenerate rows: 1000 px per component, beyond any image.
 DEGENERATE_RESIDUAL = np.array([1.0e3, 1.0e3])
 
@@ -96,15 +96,13 @@ def measure(q: dict, data: dict, params: dict, want_jacobian: bool = True):
     """
     a_img, b_img = q["a"], q["b"]
     uv = data["uv"]
-    spacing = np.asarray(params["spacing"], dtype=float)
     n = len(uv)
-    spacing_ok = bool(np.all(np.isfinite(spacing)) and np.all(spacing >= MIN_SPACING_M_PER_PX))
+    spacing_ok, s_u, s_v = _geometry.usable_spacing(params["spacing"])
     finite = _geometry.finite_rows(a_img, b_img, uv)
     if not finite.all():  # stand-ins so the arithmetic stays warning-free; overwritten below
         a_img = np.where(finite[:, None], a_img, 0.0)
         b_img = np.where(finite[:, None], b_img, 0.0)
         uv = np.where(finite[:, None], uv, 0.0)
-    s_u, s_v = spacing if spacing_ok else (1.0, 1.0)
 
     d_img = b_img - a_img
     dz = a_img[:, 2] - b_img[:, 2]  # D above
