@@ -435,23 +435,6 @@ PLUS_VALIDATION_RECORDING_MM = {"1.2": (1.247, 0.494), "2.0": (0.540, 0.224)}
 BLOCK_METHODS = ("factorcal", "PLUS-LSQR", "PLUS published")
 
 
-def edited_copy(dataset_dir: Path, suffix: str, edit) -> Path:
-    """A copy of a dataset beside it (``<name>_<suffix>``) whose dataset.yaml ``edit(doc)``
-    changes in place: what a calibration variant returns, e.g.
-    ``edited_copy(d, "noise", lambda doc: [e.update(sigma="estimate") for e in
-    doc["transforms"] if "stream" in e])``."""
-    import shutil
-
-    out = Path(dataset_dir).parent / f"{Path(dataset_dir).name}_{suffix}"
-    if out.exists():
-        shutil.rmtree(out)
-    shutil.copytree(dataset_dir, out)
-    doc = yaml.safe_load((out / "dataset.yaml").read_text())
-    edit(doc)
-    (out / "dataset.yaml").write_text(yaml.safe_dump(doc, sort_keys=False, width=100))
-    return out
-
-
 def _variant_default(dataset_dir: Path) -> Path:
     """The imported recording as ``import-plus`` writes it: the noise PLUS does not record
     estimated from the data, the frames' time offset against the tracker estimated and tested
@@ -494,8 +477,8 @@ def _variant_estimated(dataset_dir: Path) -> Path:
 
 
 #: Calibration variants of the block section, each ``(name, fn)``: ``fn`` takes the imported,
-#: segmented dataset folder and returns the folder to calibrate (the same one, or an edited
-#: copy: ``edited_copy``). Every variant is cut, calibrated and scored the same way.
+#: segmented dataset folder and returns the folder to calibrate (the same one, or a re-import
+#: beside it: ``_reimported``). Every variant is cut, calibrated and scored the same way.
 BLOCK_VARIANTS = [("guessed noise, no offset", _variant_guessed),
                   ("noise estimated, no offset", _variant_estimated),
                   ("default: noise estimated + time offset", _variant_default)]

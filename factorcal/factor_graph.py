@@ -19,7 +19,8 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 
-#: Row chunk for J^T J: one call over 74,100 rows is slower than 4,096-row chunks in OpenBLAS.
+#: Row chunk for J^T J: one call over 74,100 rows is slower than chunks of a few thousand rows
+#: in OpenBLAS.
 NORMAL_EQUATION_CHUNK = 8192
 #: Relative eigenvalue below which a direction of a singular system is dropped.
 SINGULAR_RELATIVE = 1e-15

@@ -44,6 +44,7 @@ from scipy.spatial.transform import Rotation
 
 from factorcal.errors import InputError
 from factorcal.files import atomic_dir
+from factorcal.lie import skew
 from factorcal.errors import Shown as _Shown
 
 __all__ = [
@@ -663,11 +664,8 @@ def registration_sigma(error_mm: float, landmarks_mm: np.ndarray) -> dict:
            "sigma_landmark": None, "propagated_translation": None, "covariance": None}
     if n >= 3:
         sigma = error_mm / (2.0 * math.sqrt(2.0 / math.pi) * math.sqrt(1.0 - 2.0 / n))
-        A = np.zeros((6, 6))
-        for p in P:
-            J = np.hstack([-np.array([[0, -p[2], p[1]], [p[2], 0, -p[0]], [-p[1], p[0], 0]]),
-                           np.eye(3)])
-            A += J.T @ J
+        J = np.concatenate([-skew(P), np.broadcast_to(np.eye(3), (n, 3, 3))], axis=2)
+        A = np.einsum("nij,nik->jk", J, J)  # sum_i J_i^T J_i
         if np.linalg.cond(A) < 1e12:  # not collinear
             C = sigma ** 2 * np.linalg.inv(A)
             out.update(sigma_landmark=float(sigma), covariance=C.tolist(),

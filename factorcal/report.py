@@ -89,23 +89,6 @@ VALIDATION_FILE = "validation.yaml"
 MAX_COMPONENTS = 6
 
 
-def group_label(problem, grp) -> str:
-    """The label under which :func:`factorcal.solve.residual_statistics` reports a residual
-    group (the keys of ``solution.residuals`` and of result.yaml's ``residuals``):
-    ``<sensor>/<target>`` for an observation (``#<index>`` appended when two observations share
-    the pair), ``prior/<edge>`` for a loop through the stream of a ``prior:`` on an unknown
-    edge, else the loop's own label (``loop/<edge>``)."""
-    if grp.kind == "loop":
-        for i, _ in grp.chain:
-            e = problem.graph.edge(i)
-            if e.kind == "stream" and getattr(e.stream, "prior_of", None):
-                return f"prior/{e.stream.prior_of}"
-        return grp.label
-    names = [f"{o.sensor}/{o.target}" for o in problem.ds.observations]
-    label = names[grp.obs.index]
-    return f"{label}#{grp.obs.index}" if names.count(label) > 1 else label
-
-
 def residual_rows(problem, values: dict, stats: dict) -> dict:
     """Per observation label: ``whitened`` (n, m) components r_k / std_k, plus ``t``, ``line``,
     ``item``, ``sample``, ``weight``, ``outlier``, ``z`` in ``stats``' canonical order (``stats``
@@ -113,6 +96,7 @@ def residual_rows(problem, values: dict, stats: dict) -> dict:
     import numpy as np
 
     from .engine import ROW_DIM
+    from .solve import group_label
 
     r, std = problem.noise.residual_std(values)
     zc = r / std
@@ -126,10 +110,6 @@ def residual_rows(problem, values: dict, stats: dict) -> dict:
         else:
             sub = grp.obs.wire if grp.obs.wire is not None else grp.obs.corner
             item = np.zeros(grp.n, dtype=int) if sub is None else sub[grp.rows]
-        if label not in stats:
-            raise KeyError(f"residual group {label!r} is not among the solution's residual "
-                           f"labels ({', '.join(stats)}): group_label and "
-                           "factorcal.solve.residual_statistics disagree")
         p = parts.setdefault(label, {"z": [], "t": [], "item": []})
         p["z"].append(zc[sl].reshape(grp.n, m))
         p["t"].append(grp.t)
@@ -148,12 +128,11 @@ def residual_rows(problem, values: dict, stats: dict) -> dict:
     return out
 
 
-def consistency(problem, stats: dict) -> dict:
+def consistency(problem) -> dict:
     """The data's verdict on every noise level (the figures behind the solve's consistency
     warnings, factorcal.solve.consistency_warnings): per noise component, its chi^2 share q,
     its redundancy (dof), the variance factor q / dof, the band of a correct level, the p-value
-    (a factor this far from 1 or farther) and the verdict; ``stats`` is not needed any more
-    (kept for callers)."""
+    (a factor this far from 1 or farther) and the verdict."""
     from scipy.stats import chi2
 
     from .solve import CONSISTENCY_PROBABILITY, consistency_band, noise_verdict
@@ -197,7 +176,7 @@ def write_diagnostics(solution, out_dir) -> list:
                         int(bool(e["outlier"][k])), f"{float(e['z'][k]):.6g}"]
                        + comp + [""] * (MAX_COMPONENTS - len(comp)))
     write_atomic(out_dir / RESIDUALS_FILE, buf.getvalue())
-    doc = consistency(solution.problem, solution.residuals)
+    doc = consistency(solution.problem)
     write_atomic(out_dir / CONSISTENCY_FILE, yaml.safe_dump(doc, sort_keys=False))
     return [out_dir / RESIDUALS_FILE, out_dir / CONSISTENCY_FILE]
 

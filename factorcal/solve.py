@@ -387,6 +387,23 @@ def robust_kernels_weights(z, m_of, kernel):
     return w
 
 
+def group_label(problem, grp) -> str:
+    """The label under which :func:`residual_statistics` reports a residual
+    group (the keys of ``solution.residuals`` and of result.yaml's ``residuals``):
+    ``<sensor>/<target>`` for an observation (``#<index>`` appended when two observations share
+    the pair), ``prior/<edge>`` for a loop through the stream of a ``prior:`` on an unknown
+    edge, else the loop's own label (``loop/<edge>``)."""
+    if grp.kind == "loop":
+        for i, _ in grp.chain:
+            e = problem.graph.edge(i)
+            if e.kind == "stream" and getattr(e.stream, "prior_of", None):
+                return f"prior/{e.stream.prior_of}"
+        return grp.label
+    names = [f"{o.sensor}/{o.target}" for o in problem.ds.observations]
+    label = names[grp.obs.index]
+    return f"{label}#{grp.obs.index}" if names.count(label) > 1 else label
+
+
 def residual_statistics(problem: Problem, values: dict):
     """Per observation: count, RMS in its own units, whitened RMS, down-weighted and outlier
     rows; the outliers themselves; and the total (weighted) chi^2."""
@@ -397,8 +414,6 @@ def residual_statistics(problem: Problem, values: dict):
     scale = problem.noise.row_scale
     chi2_value = float(rw @ rw)
     stats: dict = {}
-    names = [f"{o.sensor}/{o.target}" for o in problem.ds.observations]
-    names = [n if names.count(n) == 1 else f"{n}#{k}" for k, n in enumerate(names)]
     for grp in problem.groups:
         m = ROW_DIM[grp.kind]
         sl = slice(grp.offset, grp.offset + grp.size)
@@ -406,14 +421,14 @@ def residual_statistics(problem: Problem, values: dict):
         z = (r / std)[sl].reshape(grp.n, m)
         zrow = np.sqrt(np.sum(z**2, axis=1))
         w = problem.noise.weights[sl].reshape(grp.n, m)[:, 0]
+        label = group_label(problem, grp)
         if grp.kind == "loop":
-            label, source = grp.label, "transforms[%d]" % grp.chain[0][0]
+            source = "transforms[%d]" % grp.chain[0][0]
             lines = key = np.zeros(grp.n, dtype=int)
             for i, _ in grp.chain:
                 e = problem.graph.edge(i)
                 if e.kind == "stream" and e.stream.prior_of:
-                    # a prior (dataset._prior_edges): named by the unknown edge it constrains
-                    label = f"prior/{e.stream.prior_of}"
+                    # a prior (dataset._prior_edges): its source is the prior's own field
                     source = e.stream.file[len("dataset.yaml ("):-1]
                     break
             else:  # a loop row is a sample of the cycle's first stream: its file and line
@@ -424,7 +439,7 @@ def residual_statistics(problem: Problem, values: dict):
                     source = st.file
                     lines = st.line[grp.samples[first][grp.uidx]]
         else:
-            label, source = names[grp.obs.index], grp.obs.file
+            source = grp.obs.file
             lines = grp.obs.line[grp.rows]
             sub = grp.obs.wire if grp.obs.wire is not None else grp.obs.corner
             key = np.zeros(grp.n, dtype=int) if sub is None else sub[grp.rows]
@@ -487,7 +502,7 @@ def consistency_band(dof: float) -> tuple[float, float]:
     return float(chi2.ppf(tail, dof) / dof), float(chi2.ppf(1 - tail, dof) / dof)
 
 
-def _level_text(c, value: float, scale: float, unit: str) -> str:
+def _level_text(value: float, scale: float, unit: str) -> str:
     return f"{value / scale:.4g} {unit}"
 
 
@@ -529,19 +544,19 @@ def consistency_warnings(problem: Problem, stats: dict) -> list[str]:
         unit, scale = _display_unit(c, ds)
         verdict = noise_verdict(c)
         if verdict == "weakly determined":
-            out.append(f"noise of {c.label}: estimated {_level_text(c, c.sigma, scale, unit)} "
+            out.append(f"noise of {c.label}: estimated {_level_text(c.sigma, scale, unit)} "
                        f"but the data hold only {c.redundancy:.1f} effective observations of "
                        "it: the estimate is uncertain and the reported covariances may be "
                        f"optimistic; state it in the dataset ({c.field}) if it is known")
         elif verdict == "estimated" and c.sigma >= c.estimate.high * (1 - 1e-6):
             out.append(f"noise of {c.label}: the estimate stopped at the top of its range "
-                       f"({_level_text(c, c.estimate.high, scale, unit)}): the data want more "
+                       f"({_level_text(c.estimate.high, scale, unit)}): the data want more "
                        f"({c.field}: widen the range, or check the model)")
         elif verdict in ("stated noise too small", "stated noise too large"):
             lo, hi = consistency_band(c.redundancy)
             f = c.factor
-            data = _level_text(c, c.sigma * np.sqrt(f), scale, unit)
-            stated = _level_text(c, c.sigma, scale, unit)
+            data = _level_text(c.sigma * np.sqrt(f), scale, unit)
+            stated = _level_text(c.sigma, scale, unit)
             if f > hi:
                 tail = ("the stated noise is too small (or the target geometry or a length "
                         "unit is wrong); the reported sigma are too small")
