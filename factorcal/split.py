@@ -141,7 +141,7 @@ def split_blocks(dataset_dir, k: int, out_dir, *, complements: bool = False,
 def _cut(dataset_dir, k: int, out_dir, parts: list[set], margin_s, notes: list) -> list[Path]:
     """Write each part (a set of 0-based block indices) of the k-block cut as a dataset."""
     from .dataset import load_dataset
-    from .files import atomic_dir
+    from .files import OutputFolder, atomic_dir
 
     src = Path(dataset_dir)
     if src.is_file():
@@ -153,6 +153,8 @@ def _cut(dataset_dir, k: int, out_dir, parts: list[set], margin_s, notes: list) 
     if out.resolve() == src.resolve():
         raise InputError(str(out), "--out", "a folder other than the dataset's own",
                          Finding("it is the dataset"))
+    # the folder is replaced whole: refuse one holding anything split did not write
+    OutputFolder(out, patterns=(f"{BLOCK_PREFIX}*",), marker=None).check()
     with tempfile.TemporaryDirectory() as tmp:
         src = detected(src, Path(tmp) / "detect")
         ds = load_dataset(src)  # the loader's own refusals first

@@ -1261,7 +1261,7 @@ def run(args) -> int:
 
 
 def _run_blocks(args) -> int:
-    from .files import atomic_dir
+    from .files import OutputFolder, atomic_dir
 
     ks = _block_counts(args.blocks)
     if len(args.paths) != 1:
@@ -1270,6 +1270,9 @@ def _run_blocks(args) -> int:
     out = args.out or Path("factorcal-blocks")
     if out.exists() and not out.is_dir():
         raise InputError(str(out), "--out", "a folder to write to", Finding("a file"))
+    # the folder is replaced whole: refuse one holding anything a block validation did not write
+    OutputFolder(out, patterns=("k[0-9]*", "detected", BLOCK_VALIDATION_FILE),
+                 marker=BLOCK_VALIDATION_FILE).check()
     with atomic_dir(out) as tmp:
         doc = block_validation(args.paths[0], tmp, ks, {"robust": args.robust},
                                quiet=args.quiet)

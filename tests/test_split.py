@@ -203,6 +203,26 @@ def test_cli_writes_blocks_and_refuses_bad_requests_in_one_line(tmp_path, capsys
     assert not bad.exists()  # nothing written by a refused split
 
 
+def test_split_into_a_folder_of_other_files_is_refused_and_they_are_kept(tmp_path, capsys):
+    """--out is replaced whole: a folder holding files split did not write is refused (exit 2,
+    one line naming them) and left as it was; split's own previous blocks are replaced."""
+    from factorcal.cli import main
+
+    src = simulate("handeye", tmp_path / "he", seed=1, n=8)
+    precious = tmp_path / "precious"
+    precious.mkdir()
+    (precious / "thesis.txt").write_text("two years")
+    line = _refused(capsys, "split", src, "--blocks", "2", "--out", precious)
+    assert line.startswith(f"factorcal: error: {precious}: --out: expected a folder holding "
+                           "only what factorcal wrote") and "thesis.txt" in line
+    assert sorted(p.name for p in precious.iterdir()) == ["thesis.txt"]
+    assert (precious / "thesis.txt").read_text() == "two years"
+    out = tmp_path / "out"
+    assert main(["split", str(src), "--blocks", "3", "--out", str(out)]) == 0
+    assert main(["split", str(src), "--blocks", "2", "--out", str(out)]) == 0  # its own: replaced
+    assert sorted(p.name for p in out.iterdir()) == ["block1", "block2"]
+
+
 def test_plus_recording_is_segmented_then_cut_and_its_metafile_left_behind(tmp_path):
     """An imported PLUS recording has a metafile and no observation CSV yet: split segments it
     first (as calibrate would), cuts the detected rows, and leaves ``images:`` out of the

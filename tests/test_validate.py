@@ -778,3 +778,15 @@ def test_cli_validate_blocks_writes_its_document_and_warns_on_another_cell(tmp_p
     assert len(v["warnings"]) == 1 and v["consistency"]["outlier_share"] > 0.5
     assert main(["validate", str(src), "--blocks", "1,2"]) == 2
     assert "--blocks: expected block counts K >= 2" in capsys.readouterr().err
+    # --out is replaced whole: a folder of someone else's files is refused and kept; the
+    # command's own previous folder is replaced
+    precious = tmp_path / "precious"
+    precious.mkdir()
+    (precious / "notes.txt").write_text("keep")
+    assert main(["validate", str(src), "--blocks", "2", "--out", str(precious)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "notes.txt" in err[0] and f"{precious}: --out: expected" in err[0]
+    assert [p.name for p in precious.iterdir()] == ["notes.txt"]
+    assert main(["validate", str(src), "--blocks", "2", "--out", str(out), "--quiet"]) == 0
+    # (a simulated recording needs no detection, so no detected/ copy)
+    assert sorted(p.name for p in out.iterdir()) == ["block_validation.yaml", "k2"]
