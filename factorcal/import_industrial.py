@@ -63,7 +63,7 @@ import yaml
 
 from .baselines import HAND_EYE_METHODS, ROBOT_WORLD_METHODS
 from .errors import Finding, InputError, Shown
-from .files import atomic_dir
+from .files import OutputFolder, atomic_dir
 from .initialize import _mean_pose  # SciPy's rotation mean and the translation mean
 from .lie import compose, inverse, se3_log, so3_log
 
@@ -415,6 +415,8 @@ def import_industrial(cal_data, out_dir, *, corners=None, image_size=None,
                       noise: str = "estimate") -> dict:
     """Import one recording: detect the target in its images (or take ``corners``, a CSV of
     earlier detections, with ``image_size`` (w, h)) and write the dataset. Returns a summary."""
+    # the folder is replaced whole: a folder of other files is refused before any image is read
+    OutputFolder(out_dir, patterns=("dataset.yaml", "*.csv"), marker="dataset.yaml").check()
     src = load_source(cal_data)
     if corners is None:
         rows, skipped, size = detect_corners(src, quiet)

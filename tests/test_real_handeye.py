@@ -60,6 +60,14 @@ def test_committed_dataset_is_what_the_importer_makes(tmp_path):
     ii.import_industrial(SOURCE, out, corners=DATA / "corners.csv", image_size=IMAGE_SIZE)
     for name in ("dataset.yaml", "robot.csv", "corners.csv"):
         assert (out / name).read_text() == (DATA / name).read_text(), name
+    # into its own earlier output again: replaced; into a folder of other files: refused, kept
+    ii.import_industrial(SOURCE, out, corners=DATA / "corners.csv", image_size=IMAGE_SIZE)
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("keep")
+    with pytest.raises(InputError, match="notes.txt"):
+        ii.import_industrial(SOURCE, tmp_path / "mine", corners=DATA / "corners.csv",
+                             image_size=IMAGE_SIZE)
+    assert [p.name for p in (tmp_path / "mine").iterdir()] == ["notes.txt"]
 
 
 def test_robot_stream_is_the_source_pose_files():
