@@ -754,10 +754,10 @@ def _noise_levels(problem) -> dict:
 def data_information(solution) -> np.ndarray:
     """The whitened information J^T Sigma^-1 J of the solution's data at its solution (robust
     weights, noise levels and stream posterior of the solve): what its marginals invert."""
-    from threadpoolctl import threadpool_limits
+    from .solve import one_blas_thread
 
     p = solution.problem
-    with threadpool_limits(limits=1, user_api="blas"):
+    with one_blas_thread():
         p.noise.freeze(solution.values)
         try:
             N, _, _ = p.batched.linearize(solution.values)
@@ -857,7 +857,7 @@ def candidate_factors(cell: Cell, values: dict, var_cols: dict, n_params: int,
     """Per prediction, per candidate: the whitened Jacobian rows F (r, n_params) in the main
     problem's column order (``var_cols``), compressed to at most n_params rows (R of its QR),
     or None where the candidate sees nothing."""
-    from threadpoolctl import threadpool_limits
+    from .solve import one_blas_thread
 
     from .engine import Problem
 
@@ -884,7 +884,7 @@ def candidate_factors(cell: Cell, values: dict, var_cols: dict, n_params: int,
             if c.field in noise_levels:
                 problem.noise.set_sigma(c, noise_levels[c.field])
     x = {name: values[name] for name in problem.variables}
-    with threadpool_limits(limits=1, user_api="blas"):
+    with one_blas_thread():
         r, J, Jd, _ = problem.evaluate(x)
         _, Jw = problem.noise.whiten(r, J, Jd)
     F = np.zeros((len(Jw), n_params))
@@ -1077,7 +1077,7 @@ def propose(solution, candidates, k: int = 1, *, chosen=None, target=None, crite
             cell: Cell | None = None, repeat: bool = False, N_data=None) -> Proposal:
     """The ``k`` candidates that most reduce the chosen unknowns' uncertainty, picked greedily
     (module docstring); ``target`` (terms or text) scales the criterion to it."""
-    from threadpoolctl import threadpool_limits
+    from .solve import one_blas_thread
 
     problem = solution.problem
     cell = cell or Cell(problem.ds)
@@ -1095,7 +1095,7 @@ def propose(solution, candidates, k: int = 1, *, chosen=None, target=None, crite
     design = Design(problem, values, N0, chosen, D, mask, criterion)
     start = design.copy()
     poses, gains, after = [], [], []
-    with threadpool_limits(limits=1, user_api="blas"):
+    with one_blas_thread():
         left = np.ones(len(pool), bool)
         for _ in range(min(k, len(pool) if not repeat else k)):
             if not len(pool):

@@ -9,7 +9,7 @@ from pathlib import Path
 import gtsam
 import numpy as np
 from scipy.stats import chi2
-from threadpoolctl import threadpool_limits
+from threadpoolctl import ThreadpoolController
 
 from .dataset import load_dataset
 from .engine import ROW_DIM, Problem, make_factor, read_values, write_values
@@ -97,11 +97,23 @@ def calibrate(dataset, *, robust: str = "trim", progress=None, initial: dict | N
     if robust not in robust_kernels.KERNELS:
         raise InputError("command line", "--robust",
                          f"one of {', '.join(robust_kernels.KERNELS)}", robust)
-    # BLAS threads only add overhead on these tall, narrow products (74,100 x 41: 2.2 s with
-    # the default threads against 8 ms with one, measured on this project's 2-core machines)
-    with threadpool_limits(limits=1, user_api="blas"):
+    with one_blas_thread():
         return _calibrate(dataset, robust, progress or (lambda *a: None), initial,
                           offset_evidence)
+
+
+_BLAS: ThreadpoolController | None = None
+
+
+def one_blas_thread():
+    """``with one_blas_thread():`` BLAS on one thread. Its threads only add overhead on the
+    engine's tall, narrow products (74,100 x 41: 2.2 s with the default threads against 8 ms
+    with one, measured on this project's 2-core machines). The controller is made once: making
+    it scans every loaded library (18 ms with gtsam, OpenCV and open3d loaded, per solve)."""
+    global _BLAS
+    if _BLAS is None:
+        _BLAS = ThreadpoolController()
+    return _BLAS.limit(limits=1, user_api="blas")
 
 
 def _calibrate(dataset, robust, progress, initial=None, offset_evidence=True) -> Solution:
