@@ -29,3 +29,18 @@ def pytest_runtest_makereport(item, call):
         report.outcome = "failed"
         report.longrepr = (f"{reason.removeprefix('Skipped: ')}: CI needs ../shared/data beside "
                            "the checkout (FACTORCAL_ALLOW_MISSING_DATA=1 to skip instead)")
+
+
+#: Test files that share what a process caches (factorcal.datasets.rigs keeps the depth rig's
+#: seeds, ~4 s of rendering and ICP each, for the rest of the process): under pytest-xdist's
+#: ``--dist loadgroup`` (the README's test command) they run in one worker.
+SHARED_WORKER = {"test_rigs.py": "depth rig", "test_robust.py": "depth rig",
+                 "test_engine.py": "depth rig"}
+
+
+def pytest_collection_modifyitems(config, items):
+    """One xdist group per test file (module fixtures are built once, as in a serial run), the
+    files of SHARED_WORKER in one group."""
+    for item in items:
+        name = item.path.name
+        item.add_marker(pytest.mark.xdist_group(SHARED_WORKER.get(name, name)))
