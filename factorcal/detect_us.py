@@ -696,24 +696,28 @@ def detect_folder(images_dir, kind: str, quiet: bool = False, params: dict | Non
     Summary: frames, found, rejected, reasons (reason kind -> count), rejected_frames
     (t -> reason), ms_per_frame (segmentation alone) and ms_read_per_frame (PNG decoding).
     """
-    from .pipeline import progress_bar
+    from .pipeline import map_frames
 
     if kind not in DETECTORS:
         raise ValueError(f"kind must be one of {sorted(DETECTORS)}, got {kind!r}")
     det_fn = DETECTORS[kind]
     frames = _frames(Path(images_dir))
-    rows, reasons, rejected = [], Counter(), {}
-    t_read = t_det = 0.0
-    for t, f in progress_bar(frames, f"detect {kind}", "frame", not quiet):
+
+    def one(frame):  # (detection, seconds reading, seconds segmenting)
         t0 = time.perf_counter()
-        img = cv2.imread(str(f), cv2.IMREAD_GRAYSCALE)
+        img = cv2.imread(str(frame[1]), cv2.IMREAD_GRAYSCALE)
         t1 = time.perf_counter()
         if img is None:
-            raise InputError(str(f), "image", "a PNG image OpenCV can read",
+            raise InputError(str(frame[1]), "image", "a PNG image OpenCV can read",
                              Shown("a file that is not an image"))
-        d = det_fn(img, params)
-        t_det += time.perf_counter() - t1
-        t_read += t1 - t0
+        return det_fn(img, params), t1 - t0, time.perf_counter() - t1
+
+    rows, reasons, rejected = [], Counter(), {}
+    t_read = t_det = 0.0
+    for (t, _), (d, s_read, s_det) in zip(frames, map_frames(one, frames, f"detect {kind}",
+                                                             "frame", not quiet)):
+        t_read += s_read
+        t_det += s_det
         if not d.ok:
             reasons[d.reason.split(":")[0]] += 1
             rejected[t] = d.reason

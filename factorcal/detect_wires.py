@@ -1091,7 +1091,7 @@ def detect_sequence(sequence, config=None, params: dict | None = None, *,
     count), rejected_frames (index -> reason), labelling, ms_per_frame (segmentation, wall
     clock). ``progress``: a progress bar on stderr when it is a terminal.
     """
-    from factorcal.pipeline import progress_bar
+    from factorcal.pipeline import map_frames
     from factorcal.plus import Config, Sequence, read_config, read_sequence
 
     seq = sequence if isinstance(sequence, Sequence) else read_sequence(sequence)
@@ -1113,10 +1113,9 @@ def detect_sequence(sequence, config=None, params: dict | None = None, *,
     geometry = None if wires is None else wire_geometry(wires)
     use = _usable(seq)
     frames = np.flatnonzero(use)
-    dets = []
     t0 = time.perf_counter()
-    for k in progress_bar(frames, "detect", "frame", progress):
-        dets.append(detect_frame_lines(seq.images[k], n_patterns, p, geometry))
+    dets = map_frames(lambda k: detect_frame_lines(seq.images[k], n_patterns, p, geometry),
+                      frames, "detect", "frame", progress)
     dt = time.perf_counter() - t0
     times = [float(seq.timestamps[k]) for k in frames]
     labels = label_sequence(dets, p, where=where, choose_by_tracking=choose_by_tracking)

@@ -391,3 +391,41 @@ def test_detection_on_demand_shows_a_bar_on_a_terminal_only(tmp_path, monkeypatc
         assert ("detect crosswire" in text and "/4 [" in text) == shown, repr(text)
         if not shown:
             assert text == ""
+
+
+def test_frames_are_mapped_in_order_and_the_first_error_is_raised(monkeypatch):
+    """map_frames on threads gives what a loop gives, raises the error of the first failing
+    item (as the loop would, not the one a thread hit first) and restores OpenCV's threads."""
+    import time
+
+    monkeypatch.setattr(pipeline, "frame_workers", lambda: 3)
+    threads = cv2.getNumThreads()
+
+    def slow_square(k):
+        time.sleep(0.002 * (k % 5))  # out-of-order finishing
+        return k * k
+
+    assert pipeline.map_frames(slow_square, range(40), "t", "item", False) == \
+        [k * k for k in range(40)]
+
+    def fails(k):
+        if k in (7, 30):
+            time.sleep(0.05 if k == 7 else 0.0)  # 30 fails first in time
+            raise InputError(f"{k}.png", "image", "an image")
+        return k
+
+    with pytest.raises(InputError, match="^7.png"):
+        pipeline.map_frames(fails, range(40), "t", "item", False)
+    assert cv2.getNumThreads() == threads
+
+
+def test_frames_detected_on_threads_equal_those_detected_on_one(tmp_path, monkeypatch):
+    """The Z phantom's rendered frames detected on demand with 1 and 3 threads: the same
+    observation CSV, byte for byte."""
+    d = _rendered_zphantom(tmp_path)
+    csv_of = {}
+    for n in (1, 3):
+        monkeypatch.setattr(pipeline, "frame_workers", lambda n=n: n)
+        work = pipeline.with_observations(d, tmp_path / f"out{n}", quiet=True)
+        csv_of[n] = (work / "us_wires.csv").read_bytes()
+    assert csv_of[1] == csv_of[3] and csv_of[1].count(b"\n") > 100
