@@ -42,6 +42,9 @@ TARGET_BASELINE_RATIO = 3.0
 TARGET_DETECTION_MS = 2.0
 TARGET_SOLVE_3000_S = 1.0
 TARGET_GROWTH = 12.0
+TARGET_WHOLE_JOB_S = 10.0
+#: frames of seed 002's whole job (images to report.html); --quick: a small recording
+WHOLE_JOB_FRAMES, WHOLE_JOB_FRAMES_QUICK = 3000, 60
 #: rigs of the accuracy table (seed 002's phantoms and cell, seed 004's BXp and hand-eye,
 #: seed 003's dual robot and pointer touch, seed 002's tracker-robot AX = YB)
 ACCURACY_RIGS = ("zphantom_tracked", "crosswire_tracked", "sphere_tracked", "bxp", "handeye",
@@ -858,8 +861,46 @@ def detection_table(rows) -> list[str]:
     return lines
 
 
-def speed_targets(scale_rows, det_rows) -> list[dict]:
+def whole_job(workdir: Path, n: int) -> dict:
+    """Seed 002's whole job as a user runs it: ``factorcal calibrate`` (a new process: start,
+    imports, detection of the wires in n rendered B-mode PNGs on every core, labelling,
+    solve, covariance, result.yaml and report.html) on a Z-phantom recording of n frames whose
+    only observations are its images; wall seconds."""
+    import subprocess
+    import sys
+
+    from factorcal.datasets.bmode import render_observations
+
+    from .pipeline import frame_workers
+
+    d = simulate("zphantom_tracked", Path(workdir) / "whole_job", seed=0, n=n)
+    render_observations(d, quiet=True)
+    (d / "us_wires.csv").unlink()
+    t0 = time.perf_counter()
+    p = subprocess.run([sys.executable, "-m", "factorcal", "calibrate", str(d), "--out",
+                        str(Path(workdir) / "whole_job_result"), "--quiet"],
+                       capture_output=True, text=True)
+    seconds = time.perf_counter() - t0
+    if p.returncode != 0:
+        raise RuntimeError(f"whole job: factorcal calibrate exit {p.returncode}: {p.stderr}")
+    return {"frames": n, "seconds": seconds, "threads": frame_workers(),
+            "report": (Path(workdir) / "whole_job_result" / "report.html").is_file()}
+
+
+def whole_job_table(row: dict) -> list[str]:
+    return ["## Whole job: rendered Z-phantom PNGs to report.html (`factorcal calibrate`, a new "
+            "process)", "", "| frames | detection threads | wall seconds | report.html |",
+            "|---|---|---|---|",
+            f"| {row['frames']} | {row['threads']} | {row['seconds']:.1f} | "
+            f"{'written' if row['report'] else 'MISSING'} |"]
+
+
+def speed_targets(scale_rows, det_rows, job=None) -> list[dict]:
     out = []
+    if job is not None and job["frames"] == WHOLE_JOB_FRAMES:
+        out.append(_target(f"seed 002's whole job, {WHOLE_JOB_FRAMES:,} frames to report.html "
+                           f"<= {TARGET_WHOLE_JOB_S} s", job["seconds"],
+                           f"{job['seconds']:.1f} s", job["seconds"] <= TARGET_WHOLE_JOB_S))
     by_n = {r["frames"]: r["seconds"] for r in scale_rows}
     if 3000 in by_n:
         out.append(_target(f"3,000-frame joint solve with marginals <= {TARGET_SOLVE_3000_S} s",
@@ -1043,10 +1084,13 @@ def run_bench(quick: bool = False, out_dir: Path | None = None, rigs=None, seeds
         say("\n".join(detection_table(report["detection"])) + "\n", flush=True)
         report["scaling"] = scaling(frames, 1 if quick else 3, tmp)
         say("\n".join(scaling_table(report["scaling"])) + "\n", flush=True)
+        report["whole_job"] = whole_job(tmp, WHOLE_JOB_FRAMES_QUICK if quick else
+                                        WHOLE_JOB_FRAMES)
+        say("\n".join(whole_job_table(report["whole_job"])) + "\n", flush=True)
         report["active"] = active_calibration(tmp / "active", quick, rigs)
         say("\n".join(active_table(report["active"])) + "\n", flush=True)
-    report["targets"] = accuracy_targets(acc) + speed_targets(report["scaling"],
-                                                              report["detection"])
+    report["targets"] = accuracy_targets(acc) + speed_targets(
+        report["scaling"], report["detection"], report["whole_job"])
     report["targets"] += active_targets(report["active"])
     report["seconds"] = time.perf_counter() - started
     say("\n".join(targets_table(report["targets"])))

@@ -68,4 +68,8 @@ def test_bench_command_writes_json(tmp_path):
     names = [t["target"] for t in doc["targets"]]
     assert any("3,000-frame" in n for n in names) is False  # --quick stops at 1,000 frames
     assert any("growth" in n for n in names) is False
+    # the whole job ran as a user runs it, on the quick recording: a report, no 3,000 target
+    job = doc["whole_job"]
+    assert job["frames"] == 60 and job["report"] and job["seconds"] > 0
+    assert any("whole job" in n for n in names) is False
     assert any("NEES" in n for n in names)
