@@ -100,27 +100,25 @@ def test_a_start_that_does_not_fit_is_refused(monkeypatch):
     assert "px against sigma_px 0.3" in text
 
 
-def test_inconsistent_pose_loop_is_refused(tmp_path):
-    """tracker_robot with the marker poses of another cell: the loop closes nowhere near its
-    noise, whatever the closed form; refused, naming both unknowns."""
-    simulate("tracker_robot", tmp_path / "a", seed=0)
-    simulate("tracker_robot", tmp_path / "b", seed=1)
-    shutil.copy(tmp_path / "b" / "tracker_marker.csv", tmp_path / "a" / "tracker_marker.csv")
+@pytest.mark.parametrize("rig, stream, must_say", [
+    # tracker_robot with the marker poses of another cell: the loop closes nowhere near its
+    # noise, whatever the closed form; refused, naming both unknowns
+    ("tracker_robot", "tracker_marker.csv",
+     ["closed-form start of T_base_tracker, T_flange_probe_marker", "deg",
+      "mm around the loop"]),
+    # pointer_touch with robot 2's poses of another cell: the tips never meet
+    ("pointer_touch", "robot2.csv",
+     ["closed-form start of T_base1_base2 that fits its data", "the pairs of touches.csv"]),
+])
+def test_data_of_another_cell_are_refused(tmp_path, rig, stream, must_say):
+    """One stream taken from another seed's cell: no closed form fits; refused, saying why."""
+    simulate(rig, tmp_path / "a", seed=0)
+    simulate(rig, tmp_path / "b", seed=1)
+    shutil.copy(tmp_path / "b" / stream, tmp_path / "a" / stream)
     with pytest.raises(InputError) as err:
         start_of(tmp_path / "a")
-    assert "closed-form start of T_base_tracker, T_flange_probe_marker" in str(err.value)
-    assert "deg" in str(err.value) and "mm around the loop" in str(err.value)
-
-
-def test_inconsistent_point_pairs_are_refused(tmp_path):
-    """pointer_touch with robot 2's poses of another cell: the tips never meet; refused."""
-    simulate("pointer_touch", tmp_path / "a", seed=0)
-    simulate("pointer_touch", tmp_path / "b", seed=1)
-    shutil.copy(tmp_path / "b" / "robot2.csv", tmp_path / "a" / "robot2.csv")
-    with pytest.raises(InputError) as err:
-        start_of(tmp_path / "a")
-    assert "closed-form start of T_base1_base2 that fits its data" in str(err.value)
-    assert "the pairs of touches.csv" in str(err.value)
+    for words in must_say:
+        assert words in str(err.value)
 
 
 def test_eye_in_hand_cells_start_within_bound(tmp_path):
