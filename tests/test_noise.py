@@ -265,3 +265,18 @@ def test_noise_far_too_small_is_said_not_every_row_an_outlier(tmp_path):
     assert np.sum(s["outlier"]) <= 0.01 * s["count"]
     assert not any("rows are outliers" in w and f"of {s['count']} rows" in w and
                    f"{s['count']} of" in w for w in sol.warnings)
+
+
+@pytest.mark.parametrize("d, nb", [(1, 4), (6, 30), (24, 50), (96, 3)])
+def test_lower_inverse_is_the_inverse_of_the_cholesky_factors(d, nb):
+    """The whitening's L^-1 by forward substitution against LAPACK's inverse, on noise blocks
+    of the engine's sizes (well and badly conditioned)."""
+    from factorcal.noise import cholesky, lower_inverse
+
+    rng = np.random.default_rng(d)
+    A = rng.normal(size=(nb, d, d)) * np.logspace(-3, 3, d)  # condition numbers up to 1e12
+    L = cholesky(A @ np.swapaxes(A, 1, 2) + 1e-9 * np.eye(d))
+    X = lower_inverse(L)
+    ref = np.linalg.inv(L)
+    assert np.allclose(X, ref, rtol=1e-9, atol=1e-12 * np.abs(ref).max())
+    assert np.array_equal(np.triu(X, 1), np.zeros_like(X))  # lower triangular, exactly
