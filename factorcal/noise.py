@@ -54,6 +54,11 @@ MIN_REDUNDANCY = 3.0
 ROBUST_SCALE_MIN = 1.5
 #: Relative jitter added to a block covariance's diagonal if Cholesky fails (exactly singular).
 CHOLESKY_JITTER = 1e-12
+#: Noise blocks are factored and whitened this many at a time: a chunk's intermediates stay in
+#: the CPU's caches (10,000 blocks of 24 x 24 are 46 MB an array). Factoring the blocks of the
+#: bench's scaling rig: 0.19 s -> 0.11 s at 10,000 frames, 0.052 s -> 0.041 s at 3,000 (the same
+#: process, best of 3, against all blocks at once); the results are the same to rounding.
+BLOCK_CHUNK = 256
 
 
 @dataclass
@@ -210,16 +215,22 @@ class NoiseModel:
 
     def inverse_factors(self, Jd) -> dict:
         """{block size: L^-1 (nb, d, d)} with L L^T = Sigma_b (see block_factors)."""
-        return {d: lower_inverse(L) for d, L in self.block_factors(Jd)}
+        return {d: np.concatenate([lower_inverse(self._block_factor(Jd, idx[c]))
+                                   for c in _chunks(len(idx))])
+                for d, idx in self.blocks.items()}
 
     def block_factors(self, Jd):
         """(block size, L (nb, d, d)) with L L^T = Sigma_b, robust weights included."""
-        var = self.sigma_meas**2
         for d, idx in self.blocks.items():
-            S = self._delta_cov(Jd[idx], idx)  # J Sigma J^T
-            diag = S[:, np.arange(d), np.arange(d)] + var[idx]
-            S[:, np.arange(d), np.arange(d)] = diag / np.maximum(self.weights[idx], MIN_WEIGHT)
-            yield d, cholesky(S)
+            yield d, np.concatenate([self._block_factor(Jd, idx[c]) for c in _chunks(len(idx))])
+
+    def _block_factor(self, Jd, idx):
+        """L (nb, d, d) of the noise blocks whose residual indices are idx (nb, d)."""
+        d = idx.shape[1]
+        S = self._delta_cov(Jd[idx], idx)  # J Sigma J^T
+        diag = S[:, np.arange(d), np.arange(d)] + self.sigma_meas[idx] ** 2
+        S[:, np.arange(d), np.arange(d)] = diag / np.maximum(self.weights[idx], MIN_WEIGHT)
+        return cholesky(S)
 
     def whiten(self, r, J, Jd=None):
         """Whiten per noise block: L_b^-1 r_b, L_b^-1 J_b with L_b L_b^T = Sigma_b (J may be
@@ -267,16 +278,17 @@ class NoiseModel:
         N = np.zeros((P, P))
         g = np.zeros(P)
         cost = 0.0
-        for d, idx in self.blocks.items():
-            Linv = self.frozen[d]
+        for d, idx_all in self.blocks.items():
             cols = self.support(d)
-            rw = np.einsum("bij,bj->bi", Linv, r[idx]).reshape(-1)
-            cost += float(rw @ rw)
-            if not len(cols):
-                continue
-            Jw = (Linv @ J[idx[..., None], cols]).reshape(-1, len(cols))
-            N[np.ix_(cols, cols)] += Jw.T @ Jw
-            g[cols] += Jw.T @ rw
+            for c in _chunks(len(idx_all)):
+                Linv, idx = self.frozen[d][c], idx_all[c]
+                rw = np.einsum("bij,bj->bi", Linv, r[idx]).reshape(-1)
+                cost += float(rw @ rw)
+                if not len(cols):
+                    continue
+                Jw = (Linv @ J[idx[..., None], cols]).reshape(-1, len(cols))
+                N[np.ix_(cols, cols)] += Jw.T @ Jw
+                g[cols] += Jw.T @ rw
         return N, g, cost
 
     # --- variance components ---------------------------------------------------------------------
@@ -296,27 +308,35 @@ class NoiseModel:
         M, P = J.shape
         e = np.empty(M)
         sinv_diag = np.empty(M)
-        G = np.empty_like(J)
+        G = np.zeros_like(J)
+        N = np.zeros((P, P))
         n_cols = Jd.shape[1]
         g_sq = np.zeros(n_cols)  # sum_b (J_d,b^T e_b)^2 per column
         u_sq = np.zeros(n_cols)  # sum_b |L_b^-1 J_d,b[:, c]|^2 per column
-        X = {c: [] for c in range(n_cols)}
-        for d, Linv in inv.items():
-            idx = self.blocks[d]
-            rw = np.einsum("bij,bj->bi", Linv, r[idx])
-            e[idx] = np.einsum("bji,bj->bi", Linv, rw)
-            sinv_diag[idx] = np.einsum("bji,bji->bi", Linv, Linv)
-            Jw = Linv @ J[idx]
-            Gb = np.swapaxes(Linv, 1, 2) @ Jw
-            G[idx] = Gb
-            if n_cols:
-                Jdb = Jd[idx]
-                g_sq += np.sum(np.einsum("bkj,bk->bj", Jdb, e[idx]) ** 2, axis=0)
-                u_sq += np.sum((Linv @ Jdb) ** 2, axis=(0, 1))
-                Xb = np.swapaxes(Gb, 1, 2) @ Jdb  # (nb, P, n_cols)
-                for c in range(n_cols):
-                    X[c].append(Xb[:, :, c])
-        N = J.T @ G
+        XtX = np.zeros((n_cols, P, P))  # sum_b X_b[:, c] X_b[:, c]^T per column c
+        # block by block in chunks (see BLOCK_CHUNK), on each block size's parameter support
+        # (J is zero elsewhere in those rows: support())
+        for d, idx_all in self.blocks.items():
+            cols = self.support(d)
+            for c in _chunks(len(idx_all)):
+                Linv, idx = inv[d][c], idx_all[c]
+                rw = np.einsum("bij,bj->bi", Linv, r[idx])
+                e[idx] = np.einsum("bji,bj->bi", Linv, rw)
+                sinv_diag[idx] = np.einsum("bji,bji->bi", Linv, Linv)
+                if n_cols:
+                    Jdb = Jd[idx]
+                    g_sq += np.sum(np.einsum("bkj,bk->bj", Jdb, e[idx]) ** 2, axis=0)
+                    u_sq += np.sum((Linv @ Jdb) ** 2, axis=(0, 1))
+                if not len(cols):
+                    continue
+                Jw = Linv @ J[idx[..., None], cols]
+                Gb = np.swapaxes(Linv, 1, 2) @ Jw
+                G[idx[..., None], cols] = Gb
+                Jw = Jw.reshape(-1, len(cols))
+                N[np.ix_(cols, cols)] += Jw.T @ Jw
+                if n_cols:
+                    Xb = np.swapaxes(Gb, 1, 2) @ Jdb  # (nb, |cols|, n_cols)
+                    XtX[:, cols[:, None], cols] += np.einsum("bpc,bqc->cpq", Xb, Xb)
         N = 0.5 * (N + N.T)
         Ninv = np.linalg.pinv(N)
         var = self.sigma_meas**2 / np.maximum(self.weights, MIN_WEIGHT)
@@ -337,9 +357,8 @@ class NoiseModel:
             else:
                 s2 = comp.sigma**2
                 comp.q = float(s2 * np.sum(g_sq[comp.cols]))
-                Xk = np.concatenate([np.concatenate(X[c]) for c in comp.cols])  # (., P)
                 comp.redundancy = float(s2 * (np.sum(u_sq[comp.cols])
-                                              - np.sum(Ninv * (Xk.T @ Xk))))
+                                              - np.sum(Ninv * XtX[comp.cols].sum(axis=0))))
                 rest -= comp.redundancy
         #: redundancy of the full-covariance streams (no component: their levels are given)
         self.other_redundancy = max(rest, 0.0) if p.cov_streams else 0.0
@@ -550,6 +569,11 @@ def cholesky(S):
         d = S.shape[-1]
         scale = np.maximum(np.einsum("bii->b", S) / d, 1e-30)
         return np.linalg.cholesky(S + (CHOLESKY_JITTER * scale)[:, None, None] * np.eye(d))
+
+
+def _chunks(nb: int):
+    """Slices of at most BLOCK_CHUNK blocks covering range(nb)."""
+    return [slice(s, s + BLOCK_CHUNK) for s in range(0, nb, BLOCK_CHUNK)] or [slice(0, 0)]
 
 
 def lower_inverse(L):

@@ -71,13 +71,20 @@ def _true_levels(doc):
     return out
 
 
-def test_variance_components_equal_the_dense_formulas(tmp_path):
+@pytest.mark.parametrize("chunk", [None, 3])
+def test_variance_components_equal_the_dense_formulas(tmp_path, monkeypatch, chunk):
     """q_k = e^T theta_k Q_k e and r_k = tr(W theta_k Q_k) (factorcal.noise) against dense
     matrices of a hand-eye cell (corners and the robot's rotation and translation noise), and
-    the redundancies sum to M - P."""
+    the redundancies sum to M - P; with the noise blocks taken all at once and 3 at a time
+    (BLOCK_CHUNK: the chunks' boundaries, and a last chunk of 2, exercised)."""
+    import factorcal.noise as noise_module
+
     d = simulate("handeye", tmp_path / "d", seed=1, n=8)
     sol = calibrate(d, robust="none")
     p, nm = sol.problem, sol.problem.noise
+    if chunk is not None:
+        monkeypatch.setattr(noise_module, "BLOCK_CHUNK", chunk)
+        assert any(len(idx) > chunk and len(idx) % chunk for idx in nm.blocks.values())
     x = sol.values
     nm.refresh(x, lambda z, m: np.ones_like(z), correct=False)
     r, _, Jd, _ = p.evaluate(x, want_parameters=False)
@@ -104,6 +111,11 @@ def test_variance_components_equal_the_dense_formulas(tmp_path):
         assert c.q == pytest.approx(e @ Q @ e, rel=1e-9), c.label
         assert c.redundancy == pytest.approx(np.trace(W @ Q), rel=1e-7, abs=1e-9), c.label
     assert sum(c.redundancy for c in nm.components) == pytest.approx(M - p.n_params, rel=1e-9)
+    # the normal equations of the frozen whitening: J^T Sigma^-1 J, J^T Sigma^-1 r, r^T S^-1 r
+    N, g, cost = nm.normal_equations(r, J)
+    assert np.allclose(N, J.T @ Si @ J, rtol=1e-9, atol=1e-9 * np.abs(N).max())
+    assert np.allclose(g, J.T @ Si @ r, rtol=1e-9, atol=1e-9 * np.abs(g).max())
+    assert cost == pytest.approx(r @ Si @ r, rel=1e-9)
 
 
 @pytest.mark.parametrize("factor", [0.25, 4.0])
