@@ -44,7 +44,7 @@ TARGET_SOLVE_3000_S = 1.0
 TARGET_GROWTH = 12.0
 TARGET_WHOLE_JOB_S = 10.0
 #: frames of seed 002's whole job (images to report.html); --quick: a small recording
-WHOLE_JOB_FRAMES, WHOLE_JOB_FRAMES_QUICK = 3000, 60
+WHOLE_JOB_FRAMES, WHOLE_JOB_FRAMES_QUICK = 3000, 30
 #: rigs of the accuracy table (seed 002's phantoms and cell, seed 004's BXp and hand-eye,
 #: seed 003's dual robot and pointer touch, seed 002's tracker-robot AX = YB)
 ACCURACY_RIGS = ("zphantom_tracked", "crosswire_tracked", "sphere_tracked", "bxp", "handeye",

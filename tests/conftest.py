@@ -40,7 +40,9 @@ SHARED_WORKER = {"test_rigs.py": "depth rig", "test_robust.py": "depth rig",
 
 def pytest_collection_modifyitems(config, items):
     """One xdist group per test file (module fixtures are built once, as in a serial run), the
-    files of SHARED_WORKER in one group."""
+    files of SHARED_WORKER in one group, and that group first: it is the longest (about 2.5 min
+    of the suite's 9 CPU minutes), and started last it would leave one worker idle at the end."""
     for item in items:
         name = item.path.name
         item.add_marker(pytest.mark.xdist_group(SHARED_WORKER.get(name, name)))
+    items.sort(key=lambda item: item.path.name not in SHARED_WORKER)  # stable: order kept

@@ -70,6 +70,6 @@ def test_bench_command_writes_json(tmp_path):
     assert any("growth" in n for n in names) is False
     # the whole job ran as a user runs it, on the quick recording: a report, no 3,000 target
     job = doc["whole_job"]
-    assert job["frames"] == 60 and job["report"] and job["seconds"] > 0
+    assert job["frames"] == 30 and job["report"] and job["seconds"] > 0
     assert any("whole job" in n for n in names) is False
     assert any("NEES" in n for n in names)
