@@ -979,6 +979,7 @@ def consistency(problem, values: dict, cov_cal: np.ndarray) -> dict:
     the disagreement be the noise being understated, as the held-out residuals show it?)."""
     from scipy.stats import chi2 as chi2_dist
 
+    from .montecarlo import nees_band
     from .robust import outlier_bound
 
     rw, Jw, z, m_of, label, valid = held_out_whitened(problem, values)
@@ -1013,17 +1014,16 @@ def consistency(problem, values: dict, cov_cal: np.ndarray) -> dict:
     rank = int(np.linalg.matrix_rank(Jw)) if Jw.size else 0
     offset = max(total - refit, 0.0)
     dof_refit = dof - rank
-    tail = (1 - HELD_OUT_PROBABILITY) / 2
+    # chi^2 / dof is the mean of dof unit-variance squares: montecarlo's NEES band of dim 1
     out.update(dof=dof, chi2=total, chi2_per_dof=total / dof, p=float(chi2_dist.sf(total, dof)),
-               band_per_dof=[float(chi2_dist.ppf(tail, dof) / dof),
-                             float(chi2_dist.ppf(1 - tail, dof) / dof)])
+               band_per_dof=[float(x) for x in nees_band(1, dof, HELD_OUT_PROBABILITY)])
     scale2 = refit / dof_refit if dof_refit > 0 else 1.0
     out["refit"] = {"chi2": refit, "dof": dof_refit,
                     "chi2_per_dof": scale2 if dof_refit > 0 else None,
                     "p": float(chi2_dist.sf(refit, dof_refit)) if dof_refit > 0 else None}
     if dof_refit > 0:
-        out["refit"]["band_per_dof"] = [float(chi2_dist.ppf(tail, dof_refit) / dof_refit),
-                                        float(chi2_dist.ppf(1 - tail, dof_refit) / dof_refit)]
+        out["refit"]["band_per_dof"] = [float(x) for x in nees_band(1, dof_refit,
+                                                                    HELD_OUT_PROBABILITY)]
     out["offset"] = {"chi2": offset, "dof": rank,
                      "p": float(chi2_dist.sf(offset, rank)) if rank else None,
                      "p_noise_scaled": float(chi2_dist.sf(offset / max(scale2, 1.0), rank))
@@ -1477,16 +1477,14 @@ def nees_between(kind: str, values: list, covariances: list,
     band is ``chi2.ppf([tail, 1 - tail], (K - 1) d) / (K - 1)``. Also each pair of
     neighbouring blocks' own NEES. First order (the blocks' differences are small against
     the curvature of SE(3))."""
-    from scipy.stats import chi2 as chi2_dist
+    from .montecarlo import nees_band
 
     e = [tangent_difference(kind, values[0], v) for v in values]
     W = [np.linalg.inv(C) for C in covariances]
     e_bar = np.linalg.solve(sum(W), sum(w @ x for w, x in zip(W, e)))
     q = float(sum((x - e_bar) @ w @ (x - e_bar) for w, x in zip(W, e)))
     K, d = len(values), len(e[0])
-    tail = (1 - probability) / 2
-    band = [float(chi2_dist.ppf(tail, (K - 1) * d) / (K - 1)),
-            float(chi2_dist.ppf(1 - tail, (K - 1) * d) / (K - 1))]
+    band = [float(x) for x in nees_band(d, K - 1, probability)]  # the mean of K - 1 NEES
     pairs = []
     for j in range(K - 1):
         x = tangent_difference(kind, values[j], values[j + 1])
