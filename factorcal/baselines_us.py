@@ -45,7 +45,7 @@ from .engine import Problem
 from .errors import InputError
 from .frames import FrameGraph
 from .initialize import initial_values
-from .lie import compose, inverse, se3_exp, skew, to_matrix
+from .lie import compose, inverse, nearest_rotation, se3_exp, skew, to_matrix
 
 #: PLUS's outlier cut (``PlusMath::LSQRMinimize``: ``thresholdMultiplier = 3.0``) and the fewest
 #: equations it keeps (``MINIMUM_NUMBER_OF_CALIBRATION_EQUATIONS``).
@@ -113,12 +113,6 @@ def measured_chain(ds, a: str, b: str, t: np.ndarray):
     return R, p
 
 
-def _rotation_polar(M):
-    """The rotation nearest to M (polar factor, SVD) with det +1."""
-    U, _, Vt = np.linalg.svd(M)
-    return U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
-
-
 def decompose_scaled(M: np.ndarray):
     """Split a 3x4 ``[s_u r1, s_v r2, *, t]`` Image->Probe matrix into (R, t, spacing): the
     first two columns' norms are the spacing, the rotation is the polar factor of
@@ -126,7 +120,7 @@ def decompose_scaled(M: np.ndarray):
     c1, c2, t = M[:, 0], M[:, 1], M[:, 3]
     s = np.array([np.linalg.norm(c1), np.linalg.norm(c2)])
     r1, r2 = c1 / s[0], c2 / s[1]
-    return _rotation_polar(np.column_stack([r1, r2, np.cross(r1, r2)])), t, s
+    return nearest_rotation(np.column_stack([r1, r2, np.cross(r1, r2)])), t, s
 
 
 # --- Z / N-wire phantom ----------------------------------------------------------------------

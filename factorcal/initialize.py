@@ -70,7 +70,7 @@ from scipy.spatial.transform import Rotation
 
 from .engine import Group, Problem
 from .errors import Finding, InputError
-from .lie import compose, inverse, se3_log
+from .lie import compose, inverse, nearest_rotation, se3_log
 
 #: A loop's middle segment counts as constant (useless for AX = ZB) below this rotation spread.
 CONSTANT_SEGMENT_RAD = 1e-6
@@ -302,12 +302,7 @@ def _rotation(M):
     M = np.asarray(M, float)
     if not np.all(np.isfinite(M)) or np.linalg.det(M) < 0.5:
         return None
-    return _project_so3(M)
-
-
-def _project_so3(M):
-    U, _, Vt = np.linalg.svd(M)
-    return U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    return nearest_rotation(M)
 
 
 def _cauchy_cost(z) -> float:
@@ -872,7 +867,7 @@ def _axbycz_kronecker(K, P, r):
     if not np.isfinite(d) or abs(d) < 1e-12:
         return None
     lam = np.cbrt(d)
-    R_X = _project_so3(X_raw / lam)
+    R_X = nearest_rotation(X_raw / lam)
     M = v[9:].reshape(9, 9, order="F") / lam
     # M = Pz (x) Q: block (i, j) of M is Pz[i, j] Q
     rearranged = np.array([M[3 * i:3 * i + 3, 3 * j:3 * j + 3].reshape(-1)
@@ -884,7 +879,7 @@ def _axbycz_kronecker(K, P, r):
         Pz, Q = -Pz, -Q
     if np.linalg.det(Q) <= 0:
         return None
-    R_Z, R_Y = _project_so3(Pz).T, _project_so3(Q)
+    R_Z, R_Y = nearest_rotation(Pz).T, nearest_rotation(Q)
     # translations
     L = np.zeros((n, 3, 9))
     L[:, :, 0:3] = A[0]
@@ -937,7 +932,7 @@ def _bxp_rotation(z):
     c1, c2 = z[0:3], z[3:6]
     s_u, s_v = np.linalg.norm(c1), np.linalg.norm(c2)
     r1, r2 = c1 / max(s_u, 1e-300), c2 / max(s_v, 1e-300)
-    return s_u, s_v, _project_so3(np.column_stack([r1, r2, np.cross(r1, r2)]))
+    return s_u, s_v, nearest_rotation(np.column_stack([r1, r2, np.cross(r1, r2)]))
 
 
 def _linear_bxp(problem, init, pending, sensor, x_name, parts, misfits):

@@ -23,6 +23,15 @@ def skew(w: np.ndarray) -> np.ndarray:
     return S
 
 
+def nearest_rotation(M: np.ndarray) -> np.ndarray:
+    """The rotations nearest (Frobenius norm) to 3x3 matrices M (..., 3, 3): their polar
+    factors by SVD, the last singular direction flipped where needed for det +1."""
+    U, _, Vt = np.linalg.svd(np.asarray(M, dtype=float))
+    D = np.ones(U.shape[:-1])
+    D[..., -1] = np.sign(np.linalg.det(U @ Vt))
+    return (U * D[..., None, :]) @ Vt
+
+
 def adjoint(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     """Adjoint maps Ad(T) (..., 6, 6) in GTSAM order: [[R, 0], [[t]x R, R]].
 

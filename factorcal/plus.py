@@ -44,7 +44,7 @@ from scipy.spatial.transform import Rotation
 
 from factorcal.errors import InputError
 from factorcal.files import atomic_dir
-from factorcal.lie import skew
+from factorcal.lie import nearest_rotation, skew  # nearest_rotation: re-exported
 from factorcal.errors import Shown as _Shown
 
 __all__ = [
@@ -115,14 +115,6 @@ def _read_bytes(path: Path, shown: str, what: str) -> bytes:
         return path.read_bytes()
     except OSError as e:
         raise InputError(shown, "file", f"{what} (readable)", _Shown(e.strerror or str(e))) from None
-
-
-def nearest_rotation(R: np.ndarray) -> np.ndarray:
-    """The nearest rotation matrices (Frobenius norm) of (..., 3, 3) near-rotations, via SVD."""
-    U, _, Vt = np.linalg.svd(np.asarray(R, dtype=float))
-    D = np.ones(U.shape[:-1])
-    D[..., -1] = np.sign(np.linalg.det(U @ Vt))
-    return (U * D[..., None, :]) @ Vt
 
 
 def _rigid_error(M: np.ndarray, rot_tol: float) -> tuple[np.ndarray, str | None]:

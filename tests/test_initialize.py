@@ -238,3 +238,23 @@ def test_dual_robot_board_cold_start(tmp_path, seed, motion):
             gtsam.Pose3(np.asarray(truth[name]["matrix"], float))))
         nees = float(err @ np.linalg.solve(np.asarray(e["covariance"]), err))
         assert nees < chi2.ppf(1 - COLD_START_TAIL_PROBABILITY, 6), (name, err, nees)
+
+
+def test_nearest_rotation_is_the_polar_factor_with_det_plus_one():
+    """lie.nearest_rotation (closed forms, baselines, the PLUS reader) against the polar factor
+    M (M^T M)^-1/2 on noisy rotations, batched as one by one, and det +1 from a reflection."""
+    from scipy.linalg import sqrtm
+    from scipy.spatial.transform import Rotation
+
+    from factorcal.lie import nearest_rotation
+
+    rng = np.random.default_rng(3)
+    M = Rotation.random(5, random_state=4).as_matrix() + 0.05 * rng.normal(size=(5, 3, 3))
+    R = nearest_rotation(M)
+    for Mk, Rk in zip(M, R):
+        polar = Mk @ np.linalg.inv(np.real(sqrtm(Mk.T @ Mk)))
+        np.testing.assert_allclose(Rk, polar, atol=1e-12)
+        np.testing.assert_allclose(nearest_rotation(Mk), Rk, atol=1e-15)
+    reflection = np.diag([1.0, 1.0, -1.0]) @ M[0]
+    Rr = nearest_rotation(reflection)
+    assert np.linalg.det(Rr) == pytest.approx(1.0) and np.allclose(Rr.T @ Rr, np.eye(3))
