@@ -305,6 +305,14 @@ def _rotation(M):
     return nearest_rotation(M)
 
 
+def _cut(median: float, floor: float | None = None) -> float:
+    """The inlier bound of the closed forms: INLIER_CUT robust sigmas (1.4826 x the median
+    size); at least ``floor`` where one is given (pixels: MIN_CUT_PX), else a hair above, so
+    that rows an exact fit meets stay inliers."""
+    cut = INLIER_CUT * 1.4826 * median
+    return max(cut, floor) if floor is not None else cut + 1e-12
+
+
 def _cauchy_cost(z) -> float:
     """Mean Cauchy loss of sizes z (sigmas): the choice between loop candidates."""
     z = np.where(np.isfinite(z), z, BEHIND_CAMERA)
@@ -350,7 +358,7 @@ def _refined_pnp(obj, img, Kmat, dist, rv, tv):
     rv, tv = np.array(rv, float).reshape(3, 1), np.array(tv, float).reshape(3, 1)
     for _ in range(CAMERA_INLIER_ROUNDS):
         e = _reprojection(obj, img, cv2.Rodrigues(rv)[0], tv.reshape(3), Kmat, dist)
-        keep = e <= max(INLIER_CUT * 1.4826 * np.median(e), MIN_CUT_PX)
+        keep = e <= _cut(np.median(e), MIN_CUT_PX)
         if keep.sum() < 4:
             break
         rv, tv = cv2.solvePnPRefineLM(obj[keep], img[keep], Kmat, dist, rv, tv)
@@ -358,7 +366,7 @@ def _refined_pnp(obj, img, Kmat, dist, rv, tv):
     if not _finite_pose(R, t):
         return None
     e = _reprojection(obj, img, R, t, Kmat, dist)
-    cut = max(INLIER_CUT * 1.4826 * np.median(e), MIN_CUT_PX)
+    cut = _cut(np.median(e), MIN_CUT_PX)
     return float(np.median(e)), R, t, float(np.mean(e > cut))
 
 
@@ -470,7 +478,7 @@ def _camera_views(problem: Problem, init: dict) -> list:
                 err = [np.linalg.norm(cv2.projectPoints(v[2].astype(np.float32), rv, tv, Kmat,
                                                         dist)[0].reshape(-1, 2) - v[3], axis=1)
                        for v, rv, tv in zip(per_view, rvecs, tvecs)]
-                cut = max(INLIER_CUT * 1.4826 * np.median(np.concatenate(err)), MIN_CUT_PX)
+                cut = _cut(np.median(np.concatenate(err)), MIN_CUT_PX)
                 keep = [e <= cut for e in err]
             dist = np.asarray(dist, float).reshape(-1)
             K = np.array([Kmat[0, 0], Kmat[1, 1], Kmat[0, 2], Kmat[1, 2], *dist[:5]])
@@ -682,8 +690,7 @@ def _one_unknown_candidates(items, n):
         out.append((method, {items[v][1]: _value(items[v], Rm, tm)}))
         da = Rotation.from_matrix(np.swapaxes(R, 1, 2) @ Rm).magnitude()
         dt = np.linalg.norm(t - tm, axis=1)
-        keep = (da <= INLIER_CUT * 1.4826 * np.median(da) + 1e-12) & \
-               (dt <= INLIER_CUT * 1.4826 * np.median(dt) + 1e-12)
+        keep = (da <= _cut(np.median(da))) & (dt <= _cut(np.median(dt)))
         if keep.sum() == 0:
             break
     return out
@@ -1086,7 +1093,7 @@ def robust_lstsq(A: np.ndarray, b: np.ndarray, lmeds: bool = True, whiten=None):
     def refined(z):
         for _ in range(INLIER_ROUNDS):
             e = sizes(z)
-            inl = e <= INLIER_CUT * 1.4826 * np.median(e) + 1e-12
+            inl = e <= _cut(np.median(e))
             zi, _, rk, _ = np.linalg.lstsq(A[inl].reshape(-1, nz), b[inl].reshape(-1),
                                            rcond=None)
             if rk < nz:
@@ -1104,7 +1111,7 @@ def robust_lstsq(A: np.ndarray, b: np.ndarray, lmeds: bool = True, whiten=None):
     def trials_needed(e, med):
         # RANSAC's count: enough trials that an all-inlier subset was drawn with probability
         # 1 - LMEDS_MISS, for the inlier share the best solution so far shows
-        hit = float(np.mean(e <= INLIER_CUT * 1.4826 * med + 1e-12)) ** subset
+        hit = float(np.mean(e <= _cut(med))) ** subset
         return (LMEDS_TRIALS if hit <= 0 else 0 if hit >= 1 else
                 int(np.ceil(np.log(LMEDS_MISS) / np.log1p(-hit))))
 
@@ -1165,7 +1172,7 @@ def _solve_point_pairs(problem, init, views, pending, misfits):
             d = np.linalg.norm(a - (b @ R.T + ca - R @ cb), axis=1)
             cands.append((_cauchy_cost(d / scale), float(np.median(d / scale)), method, R,
                           ca - R @ cb, d))
-            keep = d <= INLIER_CUT * 1.4826 * np.median(d) + 1e-12
+            keep = d <= _cut(np.median(d))
             if keep.sum() < MIN_VIEWS:
                 break
         _, med, method, R, t, d = min(cands, key=lambda c: c[0])
