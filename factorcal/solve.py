@@ -379,22 +379,6 @@ def _levenberg_marquardt(graph, values):
     return result, optimizer.iterations()
 
 
-def row_sizes(problem: Problem, values: dict):
-    """Standardised size z of every measurement row (see factorcal.robust), expanded to the
-    row's residual dimensions, and each dimension's row size m."""
-    r, std = problem.noise.residual_std(values)
-    zz = (r / std) ** 2
-    z = np.empty_like(r)
-    m_of = np.empty(len(r), dtype=int)
-    for grp in problem.groups:
-        m = ROW_DIM[grp.kind]
-        sl = slice(grp.offset, grp.offset + grp.size)
-        zr = np.sqrt(zz[sl].reshape(grp.n, m).sum(axis=1))
-        z[sl] = np.repeat(zr, m)
-        m_of[sl] = m
-    return z, m_of
-
-
 def robust_kernels_weights(z, m_of, kernel):
     w = np.ones_like(z)
     for m in np.unique(m_of):
