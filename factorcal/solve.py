@@ -193,10 +193,10 @@ def _calibrate(dataset, robust, progress, initial=None, offset_evidence=True) ->
     joint = joint + _consider_covariance(problem, est, joint)
     cov = {name: joint[sl, sl] for name, sl in problem.var_cols.items()}
     progress("residual statistics", runs, runs)
-    stats, chi2_value = residual_statistics(problem, est)
+    r, J, valid, Jd = problem.residuals(est, want_noise=True)  # one evaluation for both
+    stats, chi2_value = residual_statistics(problem, est, evaluated=(r, valid, Jd))
     # the fit's quality, one definition everywhere: the variance factors of the noise levels
     # (factorcal.noise); chi^2 is their sum (the weighted chi^2) and its dof the redundancy
-    r, J, _, Jd = problem.residuals(est, want_noise=True)
     problem.noise.variance_components(r, J, Jd, inv=problem.noise.frozen)
     dof = float(sum(c.redundancy for c in problem.noise.components)
                 + problem.noise.other_redundancy)
@@ -404,10 +404,14 @@ def group_label(problem, grp) -> str:
     return f"{label}#{grp.obs.index}" if names.count(label) > 1 else label
 
 
-def residual_statistics(problem: Problem, values: dict):
+def residual_statistics(problem: Problem, values: dict, evaluated=None):
     """Per observation: count, RMS in its own units, whitened RMS, down-weighted and outlier
-    rows; the outliers themselves; and the total (weighted) chi^2."""
-    r, _, valid, Jd = problem.residuals(values, want_jacobian=False, want_noise=True)
+    rows; the outliers themselves; and the total (weighted) chi^2. ``evaluated``: (r, valid,
+    Jd) of ``problem.residuals(values, want_noise=True)`` where the caller has them."""
+    if evaluated is None:
+        r, _, valid, Jd = problem.residuals(values, want_jacobian=False, want_noise=True)
+    else:
+        r, valid, Jd = evaluated
     rw, _ = problem.noise.whiten(r, None, Jd)
     std = problem.noise.std(r, Jd)
     problem.noise.row_sizes(r, Jd)  # the robust scale of every row (outliers are judged by it)
