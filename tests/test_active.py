@@ -110,25 +110,27 @@ def test_candidates_that_would_not_see_the_target_are_refused(bxp, tmp_path_fact
     assert "corners fall outside the image" in pred2.reasons[1][0]
 
 
-def test_wire_and_sphere_refusals(tmp_path_factory):
-    """The N-wires must cut the plane inside the frame; a sphere's circle must be big enough."""
-    _, ds, truth = _rig(tmp_path_factory, "zphantom_tracked", n=8)
+def _image_moved(ds, truth, axis: int, metres: float):
+    """The first driven stream's first pose, and that pose moved so that the image plane moves
+    ``metres`` along its own axis ``axis`` (0: u, 2: the plane's normal): (cell, stream edge,
+    stream, moved (R, p))."""
     cell = active.Cell(ds)
     s = cell.driven[0]
     st = ds.edges[s].stream
-    T_mi = truth["T_probe_marker_image"]
-    R_ti, p_ti = compose(st.R[0], st.p[0], *T_mi)
-    moved = compose(R_ti, p_ti + R_ti[:, 0] * 0.03, *inverse(*T_mi))  # 30 mm sideways
+    T = truth["T_probe_marker_image"]
+    R_ti, p_ti = compose(st.R[0], st.p[0], *T)
+    return cell, s, st, compose(R_ti, p_ti + R_ti[:, axis] * metres, *inverse(*T))
+
+
+def test_wire_and_sphere_refusals(tmp_path_factory):
+    """The N-wires must cut the plane inside the frame; a sphere's circle must be big enough."""
+    _, ds, truth = _rig(tmp_path_factory, "zphantom_tracked", n=8)
+    cell, s, st, moved = _image_moved(ds, truth, 0, 0.03)  # 30 mm sideways
     pred = cell.predict(s, np.stack([st.R[0], moved[0]]), np.stack([st.p[0], moved[1]]), truth)
     assert pred.seen.tolist() == [True, False]
     assert "cuts the image plane outside the frame" in pred.reasons[1][0]
     _, ds2, truth2 = _rig(tmp_path_factory, "sphere_tracked", frames_per_motion=4)
-    cell2 = active.Cell(ds2)
-    s2 = cell2.driven[0]
-    st2 = ds2.edges[s2].stream
-    T = truth2["T_probe_marker_image"]
-    R_ti, p_ti = compose(st2.R[0], st2.p[0], *T)
-    out = compose(R_ti, p_ti + R_ti[:, 2] * 0.0148, *inverse(*T))  # 14.8 mm off the centre
+    cell2, s2, _, out = _image_moved(ds2, truth2, 2, 0.0148)  # 14.8 mm off the centre
     pred2 = cell2.predict(s2, out[0][None], out[1][None], truth2)
     assert not pred2.seen[0]
     assert "a circle under 20% of its radius" in pred2.reasons[0][0]
