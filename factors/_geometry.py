@@ -65,6 +65,17 @@ def finite_rows(*arrays) -> np.ndarray:
     return ok
 
 
+def points_in_sensor(R, t, points: dict):
+    """Target points ``{name: (N, 3)}`` moved into the sensor frame by the poses (R (N, 3, 3),
+    t (N, 3)) of the reference residuals: NaN on the rows whose pose is not finite, where R and
+    t are replaced by the identity so that no NaN spreads into their Jacobians. Returns
+    (R, t, {name: (N, 3)})."""
+    ok = finite_rows(R, t)
+    R = np.where(ok[:, None, None], R, np.eye(3))
+    t = np.where(ok[:, None], t, 0.0)
+    return R, t, {k: np.where(ok[:, None], transform(R, t, p), np.nan) for k, p in points.items()}
+
+
 def usable_spacing(spacing) -> tuple[bool, float, float]:
     """(ok, s_u, s_v) of a pixel spacing (2,) m/px: ok when both are finite and at least
     MIN_SPACING_M_PER_PX; otherwise (False, 1, 1), stand-ins that keep the arithmetic

@@ -173,10 +173,8 @@ def project(R: np.ndarray, t: np.ndarray, p_board: np.ndarray, K: np.ndarray) ->
     R, t, p_board, K = (np.asarray(x, dtype=float) for x in (R, t, p_board, K))
     n = p_board.shape[0] if p_board.ndim == 2 else -1
     _check(R, t, p_board, K, n)
-    ok = _geometry.finite_rows(R, t)
-    P = np.where(ok[:, None], _geometry.transform(np.where(ok[:, None, None], R, np.eye(3)),
-                                                  np.where(ok[:, None], t, 0.0), p_board), np.nan)
-    uv, _, _, valid = _project(P, K, want_jacobians=False)
+    _, _, q = _geometry.points_in_sensor(R, t, {"p_board": p_board})
+    uv, _, _, valid = _project(q["p_board"], K, want_jacobians=False)
     return np.where(valid[:, None], uv, np.nan)
 
 
@@ -200,10 +198,7 @@ def residual(R: np.ndarray, t: np.ndarray, p_board: np.ndarray, uv: np.ndarray, 
     _check(R, t, p_board, K, n)
     if uv.shape != (n, 2):
         raise ValueError(f"camera_corner.residual: want uv (N,2), got {uv.shape}")
-    ok = _geometry.finite_rows(R, t)
-    R = np.where(ok[:, None, None], R, np.eye(3))
-    t = np.where(ok[:, None], t, 0.0)
-    q = {"p_board": np.where(ok[:, None], _geometry.transform(R, t, p_board), np.nan)}
+    R, t, q = _geometry.points_in_sensor(R, t, {"p_board": p_board})
     r, J_q, J_par, valid = measure(q, {"uv": uv}, {"intrinsics": K})
     J_pose = _geometry.right_from_left(_geometry.left_jacobian(q, J_q), R, t)
     J_pose[~valid] = 0.0

@@ -98,10 +98,7 @@ def residual(R: np.ndarray, t: np.ndarray, p_b: np.ndarray, p_a: np.ndarray):
     if R.shape != (n, 3, 3) or t.shape != (n, 3) or p_b.shape != (n, 3) or p_a.shape != (n, 3):
         raise ValueError("point_pair.residual: want R (N,3,3), t (N,3), p_b (N,3), p_a (N,3); "
                          f"got {R.shape}, {t.shape}, {p_b.shape}, {p_a.shape}")
-    ok = _geometry.finite_rows(R, t)
-    R = np.where(ok[:, None, None], R, np.eye(3))
-    t = np.where(ok[:, None], t, 0.0)
-    q = {"point": np.where(ok[:, None], _geometry.transform(R, t, p_b), np.nan)}
+    R, t, q = _geometry.points_in_sensor(R, t, {"point": p_b})
     r, J_q, _, valid = measure(q, {"tip": p_a}, {})
     J_pose = _geometry.right_from_left(_geometry.left_jacobian(q, J_q), R, t)
     J_pose[~valid] = 0.0

@@ -144,10 +144,7 @@ def residual(R: np.ndarray, t: np.ndarray, p_target: np.ndarray, uv: np.ndarray,
         raise ValueError("us_point.residual: want R (N,3,3), t (N,3), p_target (N,3), uv (N,2), "
                          f"spacing (2,); got {R.shape}, {t.shape}, {p_target.shape}, {uv.shape}, "
                          f"{spacing.shape}")
-    ok = _geometry.finite_rows(R, t)
-    R = np.where(ok[:, None, None], R, np.eye(3))
-    t = np.where(ok[:, None], t, 0.0)
-    q = {"point": np.where(ok[:, None], _geometry.transform(R, t, p_target), np.nan)}
+    R, t, q = _geometry.points_in_sensor(R, t, {"point": p_target})
     r, J_q, J_par, valid = measure(q, {"uv": uv}, {"spacing": spacing})
     J_pose = _geometry.right_from_left(_geometry.left_jacobian(q, J_q), R, t)
     J_pose[~valid] = 0.0

@@ -196,15 +196,12 @@ def residual(R: np.ndarray, t: np.ndarray, p_target: np.ndarray, uvr: np.ndarray
         raise ValueError("us_sphere.residual: want R (N,3,3), t (N,3), p_target (N,3), "
                          f"uvr (N,3), spacing (2,); got {R.shape}, {t.shape}, {p_target.shape}, "
                          f"{uvr.shape}, {spacing.shape}")
-    ok = _geometry.finite_rows(R, t)
-    R = np.where(ok[:, None, None], R, np.eye(3))
-    t = np.where(ok[:, None], t, 0.0)
-    qp = np.where(ok[:, None], _geometry.transform(R, t, p_target), np.nan)
-    r, J_q, J_par, valid = measure({"point": qp}, {"uvr": uvr, "sphere_radius": sphere_radius},
+    R, t, q = _geometry.points_in_sensor(R, t, {"point": p_target})
+    r, J_q, J_par, valid = measure(q, {"uvr": uvr, "sphere_radius": sphere_radius},
                                    {"spacing": spacing})
-    J_pose = _geometry.right_from_left(_geometry.left_jacobian({"point": qp}, J_q), R, t)
+    J_pose = _geometry.right_from_left(_geometry.left_jacobian(q, J_q), R, t)
     J_pose[~valid] = 0.0
-    inside = cut_radius(np.where(valid, qp[:, 2], 0.0), sphere_radius)[2]
+    inside = cut_radius(np.where(valid, q["point"][:, 2], 0.0), sphere_radius)[2]
     return r, J_pose, J_q["point"] @ R, J_par["spacing"], valid, inside & valid
 
 

@@ -165,11 +165,7 @@ def residual(R: np.ndarray, t: np.ndarray, a: np.ndarray, b: np.ndarray, uv: np.
         raise ValueError("us_wire.residual: want R (N,3,3), t (N,3), a (N,3), b (N,3), uv (N,2), "
                          f"spacing (2,); got {R.shape}, {t.shape}, {a.shape}, {b.shape}, "
                          f"{uv.shape}, {spacing.shape}")
-    ok = _geometry.finite_rows(R, t)
-    R = np.where(ok[:, None, None], R, np.eye(3))
-    t = np.where(ok[:, None], t, 0.0)
-    q = {"a": _geometry.transform(R, t, a), "b": _geometry.transform(R, t, b)}
-    q = {k: np.where(ok[:, None], v, np.nan) for k, v in q.items()}
+    R, t, q = _geometry.points_in_sensor(R, t, {"a": a, "b": b})
     r, J_q, J_par, valid = measure(q, {"uv": uv}, {"spacing": spacing})
     J_pose = _geometry.right_from_left(_geometry.left_jacobian(q, J_q), R, t)
     J_pose[~valid] = 0.0
