@@ -177,6 +177,10 @@ class Problem:
         #: Chain items per (group, merged?) with their constant poses, for the current stream
         #: samples (cleared when the samples move: see ``stream_delta``).
         self._item_cache: dict = {}
+        #: The last solver evaluation (``residuals``): (point key, r before the stream
+        #: offset, J or None, J_d or None, valid).
+        self._memo: tuple | None = None
+        self._interp_sensors = sorted({g.interp for g in self.groups if g.interp is not None})
         self.noise = NoiseModel(self)
         if self.n_residuals < self.n_params:
             raise InputError(
@@ -422,6 +426,7 @@ class Problem:
     def stream_delta(self, delta: dict | None) -> None:
         self._stream_delta = delta
         self._item_cache.clear()  # the constant poses of every chain moved
+        self._memo = None
         self.noise.generation += 1
 
     def edge_poses(self, grp: Group, values: dict, step, per_row: bool = True):
@@ -606,16 +611,43 @@ class Problem:
         """The solver's evaluation: r (M,), J (M, P) (or None) and the validity mask, with
         constant chain ends merged (module docstring); with ``want_noise`` also the
         stream-noise Jacobian (as ``evaluate``'s, from the merged constants' stream maps), then
-        returned as a fourth value."""
-        r, J, Jd, valid = self._evaluate(values, merge=True, want_jacobian=want_jacobian
-                                         or want_noise, want_parameters=want_jacobian,
-                                         want_noise=want_noise)
+        returned as a fourth value.
+
+        The last point's evaluation is remembered (J and J_d read-only, r a copy): the solve
+        asks for the same point several times in a row (a refresh that only checks the stop,
+        then the next stage's refresh; at the solution the whitening, the linearisation, the
+        residual statistics and the variance components), and a request for more than the memo
+        holds evaluates everything asked at that point once. The memo holds the residuals
+        before ``stream_offset`` (subtracted on return) and is dropped when the stream samples
+        move (``stream_delta``)."""
+        key = self.point_key(values)
+        memo = self._memo if self._memo is not None and self._memo[0] == key else None
+        if memo is None or (want_jacobian and memo[2] is None) or (
+                want_noise and memo[3] is None):
+            wj = want_jacobian or (memo is not None and memo[2] is not None)
+            wn = want_noise or (memo is not None and memo[3] is not None)
+            r, J, Jd, valid = self._evaluate(values, merge=True, want_jacobian=wj or wn,
+                                             want_parameters=wj, want_noise=wn, offset=False)
+            for a in (J, Jd, valid):
+                a.flags.writeable = False
+            memo = self._memo = (key, r, J if wj else None, Jd if wn else None, valid)
+        _, r, J, Jd, valid = memo
+        r = r - self.stream_offset if self.stream_offset is not None else r.copy()
         if want_noise:
             return r, (J if want_jacobian else None), valid, Jd
         return r, (J if want_jacobian else None), valid
 
+    def point_key(self, values: dict) -> tuple:
+        """What an evaluation depends on besides the (constant) data: the unknowns' values and
+        the declared time offsets of the interpolated sensors, as bytes."""
+        parts = [self.time_offset(s, values) for s in self._interp_sensors]
+        for v in values.values():
+            for a in (v if isinstance(v, tuple) else (v,)):
+                parts.append(np.asarray(a).tobytes())
+        return tuple(parts)
+
     def _evaluate(self, values, merge, want_jacobian, want_parameters, want_noise,
-                  consider=None):
+                  consider=None, offset=True):
         """r, J, Jd and the mask (``evaluate``); ``consider`` (M, 6 n) or None: filled with the
         Jacobian w.r.t. the known edges with a stated error (``consider_jacobian``)."""
         M = self.n_residuals
@@ -627,7 +659,7 @@ class Problem:
         for grp in self.groups:
             self._evaluate_group(grp, values, merge, want_jacobian and want_parameters,
                                  want_jacobian and want_noise, r, J, Jd, valid, consider)
-        if self.stream_offset is not None:
+        if offset and self.stream_offset is not None:
             r -= self.stream_offset
         return r, J, Jd, valid
 

@@ -105,12 +105,8 @@ class BatchedFactor:
 
     def _key(self, x: dict):
         """The point and the noise model's generation: what a whitened evaluation depends on."""
-        parts = [self.problem.noise.generation, self.problem.stream_offset is None]
-        for v in x.values():
-            parts.append(np.asarray(v[0] if isinstance(v, tuple) else v).tobytes())
-            if isinstance(v, tuple):
-                parts.append(np.asarray(v[1]).tobytes())
-        return tuple(parts)
+        p = self.problem
+        return (p.noise.generation, p.stream_offset is None) + p.point_key(x)
 
     def linearize(self, x: dict):
         key = self._key(x)

@@ -29,6 +29,9 @@ EQUIVALENCE_COV_RTOL = 0.02
 EQUIVALENCE_EST_SIGMA = 0.05
 #: ... and the pixel spacing's relative difference (measured 3e-8 on this rig; README: 1e-5)
 EQUIVALENCE_SPACING_RTOL = 1e-6
+#: The solver's merged walk against the reference walk: the same products in another order
+#: (measured 6e-14 on the scaling rig), relative to each entry's size (and 1).
+SOLVER_PATH_ATOL = 1e-10
 
 
 def _perturbed(x, v, c, eps):
@@ -67,6 +70,36 @@ def test_problem_jacobian_matches_central_differences(tmp_path, rig):
             an = J[:, problem.var_cols[v.name]][:, c]
             err = np.linalg.norm(num - an) / max(np.linalg.norm(an), 1e-12)
             assert err < JACOBIAN_RTOL, f"{rig} {v.name}[{c}]: relative error {err:.2e}"
+    _assert_solver_path_is_the_reference(problem, x, rig)
+
+
+def _assert_solver_path_is_the_reference(problem, x, rig):
+    """The solver's evaluation (``residuals``: merged constants, and its memo of the last point)
+    equals the reference walk (``evaluate``) at x, asked in any order, and again after the
+    stream samples move (the memo must not outlive them)."""
+    def close(got, ref, what):
+        err = float(np.max(np.abs(got - ref) / (1.0 + np.abs(ref)), initial=0.0))
+        assert err < SOLVER_PATH_ATOL, f"{rig} {what}: {err:.2e}"
+
+    def same(tag):
+        r, J, Jd, valid = problem.evaluate(x)
+        asked = [problem.residuals(x, want_jacobian=False),  # r only, then more at the point
+                 problem.residuals(x, want_noise=True), problem.residuals(x)]
+        for got in asked:
+            close(got[0], r, f"{tag}: r")
+            np.testing.assert_array_equal(got[2], valid, err_msg=f"{rig} {tag}: valid")
+        close(asked[1][1], J, f"{tag}: J")
+        close(asked[2][1], J, f"{tag}: J")
+        close(asked[1][3], Jd, f"{tag}: J_delta")
+        assert not asked[2][1].flags.writeable  # the memo's J is shared: nobody may edit it
+
+    same("measured samples")
+    rng = np.random.default_rng(11)
+    Jd = problem.evaluate(x, want_parameters=False)[2]
+    problem.stream_delta = {i: rng.normal(size=(len(problem.graph.edge(i).stream.t), 6)) * 1e-3
+                            for i in problem.graph.streams}
+    problem.stream_offset = rng.normal(size=problem.n_residuals) * 1e-3 * (Jd != 0).any(axis=1)
+    same("moved samples")
 
 
 @pytest.mark.parametrize("rig", ["tracker_robot", "dual_robot", "crosswire_tracked"])
