@@ -576,17 +576,46 @@ class Problem:
         return R, t, maps
 
     @staticmethod
-    def _left_times(grp: Group, J_left: np.ndarray, Mk: np.ndarray) -> np.ndarray:
-        """J_left (n, m, 6) times a left map: one (6, 6) for all rows, or one per time (nu, 6,
-        6); rows of one time are contiguous (the groups' canonical order), so where every time
-        has the same number of rows the product is one batched matmul without a gather."""
+    def _left_times(grp: Group, J_left: np.ndarray, Mk: np.ndarray, out=None) -> np.ndarray:
+        """J_left (n, m, 6) times a left map (6, w): one for all rows, or one per time (nu, 6,
+        w); rows of one time are contiguous (the groups' canonical order), so where every time
+        has the same number of rows the product is one batched matmul without a gather.
+        Returns (n, m, w), or writes it into ``out`` ((n * m, w), e.g. a strided view of the
+        group's rows of J)."""
         n, m = J_left.shape[:2]
-        if Mk.ndim == 2:
-            return (J_left.reshape(-1, POSE_DOF) @ Mk).reshape(n, m, POSE_DOF)
+        w = Mk.shape[-1]
         nu = len(grp.ut)
-        if n % nu == 0 and np.array_equal(grp.uidx, np.repeat(np.arange(nu), n // nu)):
-            return (J_left.reshape(nu, (n // nu) * m, POSE_DOF) @ Mk).reshape(n, m, POSE_DOF)
-        return np.einsum("nmi,nij->nmj", J_left, Mk[grp.uidx])
+        regular = Mk.ndim == 2 or (n % nu == 0 and np.array_equal(
+            grp.uidx, np.repeat(np.arange(nu), n // nu)))
+        if Mk.ndim == 2:
+            shape, A = (n * m, w), J_left.reshape(-1, POSE_DOF)
+        elif regular:
+            shape, A = (nu, (n // nu) * m, w), J_left.reshape(nu, (n // nu) * m, POSE_DOF)
+        else:
+            shape, A = (n, m, w), J_left
+        if out is None:
+            out = np.empty((n * m, w))
+        target = out.view()
+        target.shape = shape  # raises rather than copy: the product must land in out
+        if regular:
+            np.matmul(A, Mk, out=target)
+        else:
+            np.einsum("nmi,nij->nmj", A, Mk[grp.uidx], out=target)
+        return out.reshape(n, m, w)
+
+    def _write_maps(self, grp: Group, J_left: np.ndarray, parts: list, out: np.ndarray):
+        """Write ``J_left`` times every map of ``parts`` ((first column, map (6, w) or (nu, 6,
+        w))) into ``out`` (the group's rows of J, J_d or the consider Jacobian, still zero
+        there): the maps side by side in one matrix over the columns they span (maps on the
+        same columns summed), then one product. One (n * m, 6) strided write per map cost
+        about 5x as much at 3,000 frames."""
+        lo = min(c for c, _ in parts)
+        hi = max(c + Mk.shape[-1] for c, Mk in parts)
+        per_time = any(Mk.ndim == 3 for _, Mk in parts)
+        M_all = np.zeros(((len(grp.ut),) if per_time else ()) + (POSE_DOF, hi - lo))
+        for c, Mk in parts:
+            M_all[..., c - lo:c - lo + Mk.shape[-1]] += Mk
+        self._left_times(grp, J_left, M_all, out=out[:, lo:hi])
 
     def evaluate(self, values: dict, want_jacobian: bool = True, want_parameters: bool = True,
                  want_noise: bool = True):
@@ -719,6 +748,38 @@ class Problem:
         valid[sl] = np.repeat(ok, m)
         if not want_jac:
             return
+        # the chain maps first: they overwrite the group's (zero) rows, the rest adds to them
+        parts: dict = {"J": [], "Jd": [], "consider": []}  # (first column, map) per destination
+        per_sample = []
+        for k, Mk in maps.items():
+            if isinstance(k, tuple):  # a stream inside merged constants: its noise
+                parts["Jd"].append((self.stream_col[k[1]], Mk))
+                continue
+            it = items[k]
+            if it.kind == "var":
+                parts["J"].append((self.var_cols[it.var].start, Mk))
+            elif it.kind == "per_sample":
+                per_sample.append((it, Mk))
+            elif it.kind == "interp":
+                _, _, v, w = self.stream_interp(grp, it.edge, values)
+                if want_params and has_dt:  # d r / d dt = J_left M v (per time)
+                    parts["J"].append((self.var_cols[dt_name].start, Mk @ v[:, :, None]))
+                if want_noise:  # the noise of the two samples around t + dt
+                    parts["Jd"].append((self.stream_col[it.edge], Mk * w[:, None, None]))
+            elif it.consider:  # a known edge's stated error (sign irrelevant, as below)
+                parts["consider"].append((self.consider_col[it.edge], Mk))
+            else:  # a stream sample's noise (sign irrelevant: enters as J Sigma J^T)
+                parts["Jd"].append((self.stream_col[it.edge], Mk))
+        for dest, name in ((J, "J"), (Jd, "Jd"), (consider, "consider")):
+            if parts[name]:
+                self._write_maps(grp, J_left, parts[name], dest[sl])
+        for it, Mk in per_sample:  # each row into the columns of its own time
+            JM = self._left_times(grp, J_left, Mk)
+            start = np.array([self.var_cols[n].start
+                              for n in grp.data["sample_vars"][it.edge]])[grp.uidx]
+            rows = (grp.offset + np.arange(grp.size)).reshape(grp.n, m)
+            cols = start[:, None] + np.arange(POSE_DOF)
+            J[rows[:, :, None], cols[:, None, :]] += JM
         if want_params and grp.kind != "loop":
             for role, Jp in J_par.items():
                 name = grp.data["parameters"][role][0]
@@ -727,36 +788,6 @@ class Problem:
             for role, name in point_jac.items():  # the point lives in the target frame
                 Jp = J_q[role] @ Rr if not per_time else np.einsum("nmk,nkj->nmj", J_q[role], Rr)
                 J[sl, self.var_cols[name]] += Jp.reshape(grp.size, 3)
-        for k, Mk in maps.items():
-            JM = self._left_times(grp, J_left, Mk)
-            if isinstance(k, tuple):  # a stream inside merged constants: its noise
-                c = self.stream_col[k[1]]
-                Jd[sl, c:c + POSE_DOF] += JM.reshape(grp.size, POSE_DOF)
-                continue
-            it = items[k]
-            if it.kind == "var":
-                J[sl, self.var_cols[it.var]] += JM.reshape(grp.size, POSE_DOF)
-            elif it.kind == "per_sample":  # each row into the columns of its own time
-                start = np.array([self.var_cols[n].start
-                                  for n in grp.data["sample_vars"][it.edge]])[grp.uidx]
-                rows = (grp.offset + np.arange(grp.size)).reshape(grp.n, m)
-                cols = start[:, None] + np.arange(POSE_DOF)
-                J[rows[:, :, None], cols[:, None, :]] += JM
-            elif it.kind == "interp":
-                _, _, v, w = self.stream_interp(grp, it.edge, values)
-                if want_params and has_dt:
-                    J[sl, self.var_cols[dt_name]] += np.einsum(
-                        "nmk,nk->nm", JM, v[grp.uidx]).reshape(-1, 1)
-                if want_noise:  # the noise of the two samples around t + dt
-                    c = self.stream_col[it.edge]
-                    Jd[sl, c:c + POSE_DOF] += (JM * w[grp.uidx][:, None, None]).reshape(
-                        grp.size, POSE_DOF)
-            elif it.consider:  # a known edge's stated error (sign irrelevant, as below)
-                c = self.consider_col[it.edge]
-                consider[sl, c:c + POSE_DOF] += JM.reshape(grp.size, POSE_DOF)
-            else:  # a stream sample's noise (sign irrelevant: enters as J Sigma J^T)
-                c = self.stream_col[it.edge]
-                Jd[sl, c:c + POSE_DOF] += JM.reshape(grp.size, POSE_DOF)
 
 
 # --- GTSAM glue: factorcal.factor_graph (kept importable from here) ------------------------------

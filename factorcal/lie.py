@@ -218,14 +218,19 @@ def _q_right(omega: np.ndarray, u: np.ndarray) -> np.ndarray:
                  (1.0 - 0.5 * p * p - co) / p**4)
     c = np.where(small, 1.0 / 120.0 - th2 / 2520.0 + th4 / 120960.0,
                  (2.0 * p - 3.0 * s + p * co) / (2.0 * p**5))
+    # the products of W = [omega]x and V = [u]x in closed form (no 3x3 matmul, 8 of them per
+    # row before): W V = u omega^T - (omega.u) I, W V W = -(omega.u) W, W W = omega omega^T
+    # - th^2 I, and so W W V + V W W - 3 W V W = c omega^T - omega c^T + (omega.u) W, W V W W +
+    # W W V W = -2 (omega.u) W W, with c = omega x u
     W = skew(omega)
-    V = skew(u)
-    WV, VW = W @ V, V @ W
-    WVW = WV @ W
-    WW = W @ W
+    wu = np.sum(omega * u, axis=-1)[..., None, None]
+    c_ = np.cross(omega, u)
+    uw = u[..., :, None] * omega[..., None, :]  # u omega^T
+    cw = c_[..., :, None] * omega[..., None, :]  # (omega x u) omega^T
+    WW = omega[..., :, None] * omega[..., None, :] - th2[..., None, None] * _I3
     a, b, c = a[..., None, None], b[..., None, None], c[..., None, None]
-    return (-0.5 * V + a * (WV + VW - WVW) + b * (WW @ V + VW @ W - 3.0 * WVW)
-            + c * (WVW @ W + W @ WVW))
+    return (-0.5 * skew(u) + a * (uw + np.swapaxes(uw, -1, -2) - 2.0 * wu * _I3 + wu * W)
+            + b * (cw - np.swapaxes(cw, -1, -2) + wu * W) - 2.0 * c * wu * WW)
 
 
 def se3_right_jacobian_inv(xi: np.ndarray) -> np.ndarray:

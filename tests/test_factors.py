@@ -516,6 +516,12 @@ def test_exp_log_helpers_match_gtsam(seed):
                                rtol=0, atol=GTSAM_LOGMAP_ATOL)
     # Leading shapes other than (N,) work too.
     assert lie.so3_log(R.reshape(2, -1, 3, 3)).shape == (2, len(R) // 2, 3)
+    # SE(3)'s Jr^-1 (its off-diagonal Q_r in closed form) against gtsam's, with translations
+    # of a few metres: Q_r's terms scale with |u|
+    xi6 = np.column_stack([xi[:, :3], rng.normal(size=(len(xi), 3)) * 2.0])
+    jr6_gtsam = np.array([gtsam.Pose3.LogmapDerivative(gtsam.Pose3.Expmap(x)) for x in xi6])
+    np.testing.assert_allclose(lie.se3_right_jacobian_inv(xi6), jr6_gtsam, rtol=0,
+                               atol=GTSAM_LOGMAP_ATOL)
 
 
 # ---------------------------------------------------------------------------------------------
