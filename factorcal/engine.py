@@ -60,6 +60,7 @@ Temporal offset
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
@@ -124,6 +125,35 @@ class Group:
     @property
     def size(self) -> int:
         return self.n * ROW_DIM[self.kind]
+
+    @cached_property
+    def per_time_rows(self) -> int:
+        """k where every time has k rows, contiguous (the canonical order), else 0: per-time
+        products then need no gather of per-row copies."""
+        nu = len(self.ut)
+        if nu and self.n % nu == 0 and np.array_equal(
+                self.uidx, np.repeat(np.arange(nu), self.n // nu)):
+            return self.n // nu
+        return 0
+
+    def moved(self, R, t, p):
+        """``R p + t`` of every row's point p (n, 3), R (3, 3) for all rows or (nu, 3, 3) per
+        time (then batched per time where per_time_rows allows)."""
+        if R.ndim == 2:
+            return transform(R, t, p)
+        k = self.per_time_rows
+        if k:
+            return (p.reshape(-1, k, 3) @ np.swapaxes(R, 1, 2) + t[:, None, :]).reshape(-1, 3)
+        return transform(R[self.uidx], t[self.uidx], p)
+
+    def times_rotation(self, G, R):
+        """Every row's ``G R`` for G (n, m, 3), R (3, 3) or (nu, 3, 3) per time."""
+        if R.ndim == 2:
+            return G @ R
+        k = self.per_time_rows
+        if k:
+            return (G.reshape(len(self.ut), -1, 3) @ R).reshape(G.shape)
+        return np.einsum("nmk,nkj->nmj", G, R[self.uidx])
 
     @property
     def m(self) -> int:
@@ -585,8 +615,7 @@ class Problem:
         n, m = J_left.shape[:2]
         w = Mk.shape[-1]
         nu = len(grp.ut)
-        regular = Mk.ndim == 2 or (n % nu == 0 and np.array_equal(
-            grp.uidx, np.repeat(np.arange(nu), n // nu)))
+        regular = Mk.ndim == 2 or grp.per_time_rows > 0
         if Mk.ndim == 2:
             shape, A = (n * m, w), J_left.reshape(-1, POSE_DOF)
         elif regular:
@@ -720,24 +749,25 @@ class Problem:
             for edge, partial in suffix:
                 maps[("stream", edge, "end")] = Ad_end @ partial
         per_time = R.ndim == 3
-        Rr, tr = (R[grp.uidx], t[grp.uidx]) if per_time else (R, t)
         sl = slice(grp.offset, grp.offset + grp.size)
         m = grp.m
         want_jac = want_params or want_noise or (consider is not None and bool(need))
         point_jac = {}
         if grp.kind == "loop":
             if not per_time:
-                Rr, tr = np.broadcast_to(Rr, (grp.n, 3, 3)), np.broadcast_to(tr, (grp.n, 3))
+                Rr, tr = np.broadcast_to(R, (grp.n, 3, 3)), np.broadcast_to(t, (grp.n, 3))
+            else:
+                Rr, tr = (R, t) if grp.per_time_rows == 1 else (R[grp.uidx], t[grp.uidx])
             res, J_left, ok = pose_loop.measure_pose(Rr, tr, want_jac)
         else:
             mod = REGISTRY[grp.kind]
             data = grp.data if moved is None else {**grp.data, **moved}
-            q = {name: transform(Rr, tr, data[name]) for name in mod.TARGET_POINTS}
+            q = {name: grp.moved(R, t, data[name]) for name in mod.TARGET_POINTS}
             params = {}
             for role, (name, known) in grp.data["parameters"].items():
                 value = values[name] if known is None else known
                 if role in mod.POINT_PARAMETERS:
-                    q[role] = transform(Rr, tr, np.broadcast_to(value, (grp.n, 3)))
+                    q[role] = grp.moved(R, t, np.broadcast_to(value, (grp.n, 3)))
                     if want_params and name in self.variables:
                         point_jac[role] = name
                 else:
@@ -786,8 +816,8 @@ class Problem:
                 if name in self.variables:
                     J[sl, self.var_cols[name]] += Jp.reshape(grp.size, -1)
             for role, name in point_jac.items():  # the point lives in the target frame
-                Jp = J_q[role] @ Rr if not per_time else np.einsum("nmk,nkj->nmj", J_q[role], Rr)
-                J[sl, self.var_cols[name]] += Jp.reshape(grp.size, 3)
+                J[sl, self.var_cols[name]] += grp.times_rotation(J_q[role], R).reshape(
+                    grp.size, 3)
 
 
 # --- GTSAM glue: factorcal.factor_graph (kept importable from here) ------------------------------
