@@ -129,11 +129,16 @@ STILL_SIGMAS = 6.0
 KRON_MIN_SAMPLES = 10
 SUBLOOP_KEEP = 3
 #: OpenCV's AX = XB methods use all pairs of samples (quadratic time): at most this many
-#: samples enter them.
-HAND_EYE_SAMPLES = 40
+#: samples enter them (40: 68 ms for the five methods, 20: 21 ms; the robot-world forms see
+#: CLOSED_FORM_SAMPLES, and the fit check judges every candidate on all samples).
+HAND_EYE_SAMPLES = 20
 #: The robot-world closed forms (linear in the samples) see at most this many samples, evenly
 #: spread: a start needs far fewer than a sweep holds, and the fit check judges it on all.
 CLOSED_FORM_SAMPLES = 300
+#: The linear BXp start solves on at most this many rows, evenly spread over the sweep (its
+#: least squares cost grows with the rows: 27,000 wire rows at 3,000 frames took 0.25 s); the
+#: 180 deg reading and the fit check are judged on every row.
+BXP_START_ROWS = 3000
 #: Observations whose linear start is a point seen in the image. A sphere's circle centre
 #: stands in for the sphere centre (seed 002's assumption), off by the distance d of the centre
 #: from the plane; so only the largest circles enter (SPHERE_START_RADIUS_SHARE), whose d is
@@ -1014,7 +1019,9 @@ def _linear_bxp(problem, init, pending, sensor, x_name, parts, misfits):
     # (one seed of 48: 94 mm off) from the truth. Least squares over all of them, then the
     # inlier rounds, instead.
     spheres = any(g.kind == "us_sphere" for g, *_ in parts)
-    z = robust_lstsq(A, b, lmeds=not spheres, whiten=whitened)
+    s = np.unique(np.linspace(0, len(A) - 1, min(len(A), BXP_START_ROWS)).round().astype(int))
+    z = robust_lstsq(A[s], b[s], lmeds=not spheres,
+                     whiten=lambda z, r, rows=slice(None): whitened(z, r, s[rows]))
     if z is None:
         return set()
     cands = [("linear BXp", z)]
@@ -1022,8 +1029,8 @@ def _linear_bxp(problem, init, pending, sensor, x_name, parts, misfits):
     # solved again: the other reading of a sweep that hardly turns about the normal
     zf = z.copy()
     zf[0:6] = -z[0:6]
-    rest, *_ = np.linalg.lstsq(A[:, :, 6:].reshape(-1, nz - 6),
-                               (b - A[:, :, :6] @ zf[:6]).reshape(-1), rcond=None)
+    rest, *_ = np.linalg.lstsq(A[s][:, :, 6:].reshape(-1, nz - 6),
+                               (b[s] - A[s][:, :, :6] @ zf[:6]).reshape(-1), rcond=None)
     zf[6:] = rest
     cands.append(("linear BXp turned 180 deg about the image normal", zf))
     costs = [_msac_cost(whitened(zc, np.einsum("nij,j->ni", A, zc) - b)) for _, zc in cands]

@@ -32,14 +32,12 @@ LM_ABSOLUTE_TOL = 1e-4
 IRLS_MAX_ROUNDS = 10
 IRLS_WEIGHT_TOL = 1e-3
 STEP_TOL_SIGMA = 0.02
-#: A stage before the last (Huber before the trim) stops once a round moved the estimate by
-#: less than this and changed no weight by more than STAGE_WEIGHT_TOL: it only has to put the
-#: last stage's first weights near their fixed point, which that stage then iterates to. A step
-#: of s in this norm moves no whitened row by more than s (N >= j j^T for each row j), against
-#: the trim's cut at 3.3 (1-d) to 3.7 (2-d) sigma. 1.0 instead of 0.3: one Huber round fewer at
-#: 3,000 frames (2.2 s instead of 2.7 s), the answer 2e-5 sigma from 0.3's at 300, 3,000 and
-#: 10,000 frames of the bench's scaling rig; tests/test_robust.py's outlier rigs pass as before.
-STAGE_STEP_TOL_SIGMA = 1.0
+#: A stage before the last (Huber before the trim) stops once a refresh changed no weight by
+#: more than STAGE_WEIGHT_TOL (after at least one LM run with its own weights): it only has to
+#: put the last stage's first weights near their fixed point, which that stage then iterates
+#: to from the same point, so the step of its last run does not matter. (It stopped also on a
+#: step under 1 sigma before: at 3,000 frames a start from fewer rows gave a 1.07 sigma step
+#: with the weights settled to 0.02, and a whole Huber round more.)
 STAGE_WEIGHT_TOL = 0.05
 #: Noise levels to estimate have settled when a variance-component step moves none of them by
 #: more than this share (their own uncertainty, sigma / sqrt(2 r), is a few % at best).
@@ -141,7 +139,7 @@ def _calibrate(dataset, robust, progress, initial=None, offset_evidence=True) ->
         # a stage before the last only prepares the next one's weights (Huber before the
         # trim: which rows are outliers): it need not converge to the last stage's precision
         last = k_stage == len(stages) - 1
-        step_tol = STEP_TOL_SIGMA if last else STAGE_STEP_TOL_SIGMA
+        step_tol = STEP_TOL_SIGMA if last else np.inf
         weight_tol = IRLS_WEIGHT_TOL if last else STAGE_WEIGHT_TOL
         for round_ in range(IRLS_MAX_ROUNDS):
             # weights from the current estimate (the closed-form start first), then LM with
