@@ -41,7 +41,8 @@ TARGET_CRLB_RATIO = 1.1
 TARGET_BASELINE_RATIO = 3.0
 TARGET_DETECTION_MS = 2.0
 TARGET_SOLVE_3000_S = 1.0
-TARGET_GROWTH = 12.0
+TARGET_SOLVE_10000_S = 4.0
+TARGET_GROWTH = 10.0  # issue 13: 300 -> 3,000 frames at most 10x
 TARGET_WHOLE_JOB_S = 10.0
 #: frames of seed 002's whole job (images to report.html); --quick: a small recording
 WHOLE_JOB_FRAMES, WHOLE_JOB_FRAMES_QUICK = 3000, 30
@@ -775,6 +776,35 @@ def scaling(frames, repeats: int, workdir: Path) -> list[dict]:
     return out
 
 
+def cold_start(workdir: Path, n: int) -> dict:
+    """The n-frame solve of ``scaling`` in a new process: seconds to import factorcal (numpy,
+    gtsam, OpenCV, SciPy), of its first solve and of a second one in the same process (what a
+    long-lived process, e.g. a robot loop re-solving after each pose, pays from then on)."""
+    import subprocess
+    import sys
+
+    code = (
+        "import time, json; t0 = time.perf_counter()\n"
+        "from factorcal.dataset import load_dataset\n"
+        "from factorcal.solve import calibrate\n"
+        "t1 = time.perf_counter(); ds = load_dataset(%r)\n"
+        "t2 = time.perf_counter(); calibrate(ds); t3 = time.perf_counter(); calibrate(ds)\n"
+        "t4 = time.perf_counter()\n"
+        "print(json.dumps({'import_s': t1 - t0, 'load_s': t2 - t1, 'first_s': t3 - t2, "
+        "'second_s': t4 - t3}))\n") % str(Path(workdir) / f"scale_{n}")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    if p.returncode != 0:
+        raise RuntimeError(f"cold start: exit {p.returncode}: {p.stderr}")
+    return {"frames": n, **json.loads(p.stdout.strip().splitlines()[-1])}
+
+
+def cold_table(row: dict) -> list[str]:
+    return [f"Cold and warm, {row['frames']:,} frames in a new process: imports "
+            f"{row['import_s']:.2f} s, loading the dataset {row['load_s']:.2f} s, first solve "
+            f"{row['first_s']:.2f} s, second solve {row['second_s']:.2f} s (the table above: "
+            "warm, in the bench's process)."]
+
+
 def scaling_table(rows: list[dict]) -> list[str]:
     lines = ["## Speed: solve + marginals, Z phantom + checkerboard joint graph "
              "(robotic_us with a flange camera: 5 poses, spacing, intrinsics)", "",
@@ -905,6 +935,10 @@ def speed_targets(scale_rows, det_rows, job=None) -> list[dict]:
     if 3000 in by_n:
         out.append(_target(f"3,000-frame joint solve with marginals <= {TARGET_SOLVE_3000_S} s",
                            by_n[3000], f"{by_n[3000]:.2f} s", by_n[3000] <= TARGET_SOLVE_3000_S))
+    if 10000 in by_n:
+        out.append(_target(f"10,000-frame joint solve with marginals <= {TARGET_SOLVE_10000_S} s",
+                           by_n[10000], f"{by_n[10000]:.2f} s",
+                           by_n[10000] <= TARGET_SOLVE_10000_S))
     if 300 in by_n and 3000 in by_n:
         g = by_n[3000] / by_n[300]
         out.append(_target(f"growth 300 -> 3,000 frames <= {TARGET_GROWTH} x", g, f"{g:.1f} x",
@@ -1083,7 +1117,9 @@ def run_bench(quick: bool = False, out_dir: Path | None = None, rigs=None, seeds
         report["detection"] = detection_speed(tmp)
         say("\n".join(detection_table(report["detection"])) + "\n", flush=True)
         report["scaling"] = scaling(frames, 1 if quick else 3, tmp)
-        say("\n".join(scaling_table(report["scaling"])) + "\n", flush=True)
+        report["cold_start"] = cold_start(tmp, frames[-1] if quick else 3000)
+        say("\n".join(scaling_table(report["scaling"]) + [""] + cold_table(
+            report["cold_start"])) + "\n", flush=True)
         report["whole_job"] = whole_job(tmp, WHOLE_JOB_FRAMES_QUICK if quick else
                                         WHOLE_JOB_FRAMES)
         say("\n".join(whole_job_table(report["whole_job"])) + "\n", flush=True)
