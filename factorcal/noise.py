@@ -308,12 +308,20 @@ class NoiseModel:
         M, P = J.shape
         e = np.empty(M)
         sinv_diag = np.empty(M)
-        G = np.zeros_like(J)
         N = np.zeros((P, P))
         n_cols = Jd.shape[1]
         g_sq = np.zeros(n_cols)  # sum_b (J_d,b^T e_b)^2 per column
         u_sq = np.zeros(n_cols)  # sum_b |L_b^-1 J_d,b[:, c]|^2 per column
         XtX = np.zeros((n_cols, P, P))  # sum_b X_b[:, c] X_b[:, c]^T per column c
+        var = self.sigma_meas**2 / np.maximum(self.weights, MIN_WEIGHT)
+        # per measurement component k: sum over its rows of c_i G_i G_i^T and of w_i c_i G_i
+        # G_i^T (G_i the row of G = Sigma^-1 J), accumulated block by block (no M x P G)
+        measurement = [c for c in self.components if c.kind == "measurement"]
+        comp_of_row = np.full(M, -1)
+        for k, comp in enumerate(measurement):
+            comp_of_row[comp.rows] = k
+        GcG = np.zeros((len(measurement), P, P))
+        GwcG = np.zeros((len(measurement), P, P))
         # block by block in chunks (see BLOCK_CHUNK), on each block size's parameter support
         # (J is zero elsewhere in those rows: support())
         for d, idx_all in self.blocks.items():
@@ -331,15 +339,23 @@ class NoiseModel:
                     continue
                 Jw = Linv @ J[idx[..., None], cols]
                 Gb = np.swapaxes(Linv, 1, 2) @ Jw
-                G[idx[..., None], cols] = Gb
                 Jw = Jw.reshape(-1, len(cols))
                 N[np.ix_(cols, cols)] += Jw.T @ Jw
+                rows, Gf = idx.reshape(-1), Gb.reshape(-1, len(cols))
+                ks = comp_of_row[rows]
+                for k in np.unique(ks[ks >= 0]):
+                    sel = ks == k
+                    Gs, c_i = Gf[sel], var[rows[sel]]
+                    GcG[k][np.ix_(cols, cols)] += (Gs * c_i[:, None]).T @ Gs
+                    GwcG[k][np.ix_(cols, cols)] += (
+                        Gs * (c_i * self.weights[rows[sel]])[:, None]).T @ Gs
                 if n_cols:
-                    Xb = np.swapaxes(Gb, 1, 2) @ Jdb  # (nb, |cols|, n_cols)
-                    XtX[:, cols[:, None], cols] += np.einsum("bpc,bqc->cpq", Xb, Xb)
+                    # X_b = G_b^T J_d,b per column c, as one batched product over the columns
+                    Xt = np.ascontiguousarray(np.transpose(
+                        np.swapaxes(Gb, 1, 2) @ Jdb, (2, 0, 1)))  # (n_cols, nb, |cols|)
+                    XtX[:, cols[:, None], cols] += np.swapaxes(Xt, 1, 2) @ Xt
         N = 0.5 * (N + N.T)
         Ninv = np.linalg.pinv(N)
-        var = self.sigma_meas**2 / np.maximum(self.weights, MIN_WEIGHT)
         # the redundancy of what no component holds (full-covariance streams): the total
         # M - P less every component's (unweighted) share
         rest = float(M - np.linalg.matrix_rank(N))
@@ -348,12 +364,11 @@ class NoiseModel:
                 i = comp.rows
                 c_i = var[i]
                 w_i = self.weights[i]
+                k = next(j for j, c in enumerate(measurement) if c is comp)
                 comp.q = float(np.sum(c_i * e[i] ** 2))
-                Gk = G[i] * np.sqrt(c_i)[:, None]
-                Gw = Gk * np.sqrt(w_i)[:, None]
                 comp.redundancy = float(np.sum(w_i * c_i * sinv_diag[i])
-                                        - np.sum(Ninv * (Gw.T @ Gw)))
-                rest -= float(np.sum(c_i * sinv_diag[i]) - np.sum(Ninv * (Gk.T @ Gk)))
+                                        - np.sum(Ninv * GwcG[k]))
+                rest -= float(np.sum(c_i * sinv_diag[i]) - np.sum(Ninv * GcG[k]))
             else:
                 s2 = comp.sigma**2
                 comp.q = float(s2 * np.sum(g_sq[comp.cols]))
