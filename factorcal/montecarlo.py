@@ -13,7 +13,7 @@ from pathlib import Path
 import gtsam
 import numpy as np
 import yaml
-from scipy.stats import chi2
+from .distributions import chi2
 
 from factorcal.datasets.rigs import RIGS, simulate
 

@@ -463,7 +463,7 @@ class NoiseModel:
             rows_of.setdefault(key, []).append(np.arange(sl.start, sl.stop))
         scale = np.ones(len(r))
         if robust_scale:
-            from scipy.stats import chi2 as chi2_dist
+            from .distributions import chi2 as chi2_dist
 
             for rows in rows_of.values():
                 rows = np.concatenate(rows)

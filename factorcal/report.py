@@ -133,7 +133,7 @@ def consistency(problem) -> dict:
     warnings, factorcal.solve.consistency_warnings): per noise component, its chi^2 share q,
     its redundancy (dof), the variance factor q / dof, the band of a correct level, the p-value
     (a factor this far from 1 or farther) and the verdict."""
-    from scipy.stats import chi2
+    from .distributions import chi2
 
     from .solve import CONSISTENCY_PROBABILITY, consistency_band, noise_verdict
 

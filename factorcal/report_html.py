@@ -294,7 +294,7 @@ def fig_whitened_histogram(label: str, kind: str, whitened, outlier) -> bytes:
     """Histogram of every whitened residual component r_k / std_k of one observation (inlier
     rows; outlier rows counted in the legend) with the N(0, 1) density a correct noise model
     gives."""
-    from scipy.stats import norm
+    from .distributions import normal_pdf
 
     plt = _plt()
     comp = np.asarray(whitened, dtype=float)
@@ -308,7 +308,7 @@ def fig_whitened_histogram(label: str, kind: str, whitened, outlier) -> bytes:
                                                               / (bins[1] - bins[0])),
             color="tab:blue", alpha=0.7, label=f"{x.size} components")
     g = np.linspace(-HIST_RANGE, HIST_RANGE, 400)
-    ax.plot(g, norm.pdf(g), "k-", lw=1.2, label="N(0, 1)")
+    ax.plot(g, normal_pdf(g), "k-", lw=1.2, label="N(0, 1)")
     extra = [f"sd {np.std(x):.3f}" if x.size else "no rows"]
     if x.size - inside.size:
         extra.append(f"{x.size - inside.size} beyond +-{HIST_RANGE:g}")

@@ -21,7 +21,7 @@ large to any of the observation's ``n`` rows with probability below ``OUTLIER_FA
 from __future__ import annotations
 
 import numpy as np
-from scipy.stats import chi2
+from .distributions import chi2
 
 KERNELS = ("huber", "cauchy", "trim", "none")
 #: ``trim``: rows a correct model shows with probability below this get weight 0.

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import gtsam
 import numpy as np
-from scipy.stats import chi2
+from .distributions import chi2
 from threadpoolctl import ThreadpoolController
 
 from .dataset import load_dataset

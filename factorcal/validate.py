@@ -977,7 +977,7 @@ def consistency(problem, values: dict, cov_cal: np.ndarray) -> dict:
     {label: {rows, outlier_rows}}}``; ``p`` upper-tail probabilities; ``p_noise_scaled`` the
     offset test with both covariances scaled by the refit's chi2/dof where it exceeds 1 (can
     the disagreement be the noise being understated, as the held-out residuals show it?)."""
-    from scipy.stats import chi2 as chi2_dist
+    from .distributions import chi2 as chi2_dist
 
     from .montecarlo import nees_band
     from .robust import outlier_bound

@@ -148,3 +148,20 @@ def test_interrupted_write_leaves_the_previous_result(tmp_path, monkeypatch):
         write_atomic(path, "half a result")
     assert path.read_bytes() == before
     assert [p.name for p in out.iterdir()] == ["result.yaml"]
+
+
+def test_chi2_from_incomplete_gamma_equals_scipy_stats():
+    """factorcal.distributions (imported instead of scipy.stats, whose import is two thirds of
+    the CLI's start) gives scipy.stats.chi2's tails and quantiles, and the normal density."""
+    from scipy import stats
+
+    from factorcal.distributions import chi2, normal_pdf
+
+    x = np.array([1e-6, 0.1, 0.5, 1.0, 3.0, 10.0, 40.0, 150.0])
+    q = np.array([1e-12, 1e-6, 0.001, 0.05, 0.5, 0.95, 0.999])
+    for k in (1, 2, 3, 6, 17, 600):
+        np.testing.assert_allclose(chi2.cdf(x, k), stats.chi2.cdf(x, k), rtol=1e-12, atol=1e-300)
+        np.testing.assert_allclose(chi2.sf(x, k), stats.chi2.sf(x, k), rtol=1e-12, atol=1e-300)
+        np.testing.assert_allclose(chi2.ppf(q, k), stats.chi2.ppf(q, k), rtol=1e-12)
+        np.testing.assert_allclose(chi2.isf(q, k), stats.chi2.isf(q, k), rtol=1e-12)
+    np.testing.assert_allclose(normal_pdf(x - 3.0), stats.norm.pdf(x - 3.0), rtol=1e-14)
