@@ -125,6 +125,7 @@ class NoiseModel:
         self.components: list[NoiseComponent] = self._components()
         self._support: dict = {}  # block size -> parameter columns (support)
         self._sample_rows: dict | None = None  # stream -> each residual's sample (-1: none)
+        self._delta_rows: dict | None = None  # stream -> (its rows, their samples)
         self.other_redundancy = 0.0  # see variance_components
 
     # --- components ------------------------------------------------------------------------
@@ -410,7 +411,7 @@ class NoiseModel:
         r, J, _, Jd = p.residuals(values, want_jacobian=want_J, want_noise=True)
         y = r  # the linear prediction at the measured samples: the residual less J_d delta,
         if p.stream_offset is not None:  # as evaluated at the moved samples, plus the offset
-            y = r + p.stream_offset - np.einsum("ij,ij->i", Jd, self._stacked(p.stream_delta))
+            y = r + p.stream_offset - self._applied(Jd, p.stream_delta)
         level_change = 0.0
         if want_J:
             # variance-component steps at this estimate: the levels hardly move the estimate
@@ -434,7 +435,7 @@ class NoiseModel:
             # whitening and the offset differ from those at the moved samples to second order
             delta = self._posterior_delta(y, Jd, inv)
             p.stream_delta = delta
-            p.stream_offset = np.einsum("ij,ij->i", Jd, self._stacked(delta))
+            p.stream_offset = self._applied(Jd, delta)
         self.frozen = inv
         return change, level_change, False
 
@@ -488,16 +489,21 @@ class NoiseModel:
             self._sample_rows = hit
         return hit
 
-    def _stacked(self, delta):
-        """(M, 6 n_s): each row's stream samples' deltas."""
+    def _applied(self, Jd, delta) -> np.ndarray:
+        """J_d delta (M,): each row's stream-noise Jacobian times its samples' deltas, stream
+        by stream on the rows that use one of its samples (no (M, 6 n_s) stack of deltas:
+        that cost 5x as much at 3,000 frames)."""
         p = self.p
-        rows_of = self._sample_of_row()
-        D = np.zeros((p.n_residuals, POSE_DOF * len(p.graph.streams)))
+        out = np.zeros(p.n_residuals)
+        if self._delta_rows is None:  # the rows of each stream's samples, and which sample
+            rows_of = self._sample_of_row()
+            self._delta_rows = {i: (np.flatnonzero(k >= 0), k[k >= 0])
+                                for i, k in rows_of.items()}
         for i, c in p.stream_col.items():
             if i in delta:
-                rows = rows_of[i] >= 0
-                D[rows, c:c + POSE_DOF] = delta[i][rows_of[i][rows]]
-        return D
+                rows, smp = self._delta_rows[i]
+                out[rows] += np.einsum("ij,ij->i", Jd[rows, c:c + POSE_DOF], delta[i][smp])
+        return out
 
     def _posterior_delta(self, y, Jd, inv):
         """delta* = -Sigma_delta J_d^T Sigma_b^-1 y of every stream sample: its posterior mean
