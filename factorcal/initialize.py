@@ -474,8 +474,9 @@ def _camera_views(problem: Problem, init: dict) -> list:
                     int(np.ceil(uv_all[:, 1].max() + uv_all[:, 1].min())),
                 )
             keep = [np.ones(len(v[2]), bool) for v in per_view]
-            for _ in range(CAMERA_INLIER_ROUNDS + 1):
+            for round_ in range(CAMERA_INLIER_ROUNDS + 1):
                 # calibrate, then drop corners far off the fit (mis-detections) and again
+                # (not when no corner was dropped: the same calibration would come back)
                 obj = [v[2][k].astype(np.float32) for v, k in zip(per_view, keep)]
                 img = [v[3][k].astype(np.float32).reshape(-1, 1, 2)
                        for v, k in zip(per_view, keep)]
@@ -484,7 +485,11 @@ def _camera_views(problem: Problem, init: dict) -> list:
                                                         dist)[0].reshape(-1, 2) - v[3], axis=1)
                        for v, rv, tv in zip(per_view, rvecs, tvecs)]
                 cut = _cut(np.median(np.concatenate(err)), MIN_CUT_PX)
-                keep = [e <= cut for e in err]
+                kept = [e <= cut for e in err]
+                if round_ == CAMERA_INLIER_ROUNDS or all(
+                        np.array_equal(a, b) for a, b in zip(kept, keep)):
+                    break
+                keep = kept
             dist = np.asarray(dist, float).reshape(-1)
             K = np.array([Kmat[0, 0], Kmat[1, 1], Kmat[0, 2], Kmat[1, 2], *dist[:5]])
             init[f"intrinsics/{sensor_name}"] = K
