@@ -940,7 +940,8 @@ def held_out_whitened(problem, values: dict):
     ``label`` its observation ("loop/..." for a pose loop)."""
     from .engine import ROW_DIM
 
-    r, std = problem.noise.residual_std(values)
+    r, J, valid, Jd = problem.residuals(values, want_noise=True)  # one evaluation for all
+    std = problem.noise.std(r, Jd)
     M = len(r)
     z, m_of, label = np.empty(M), np.empty(M, int), np.empty(M, dtype=object)
     for grp in problem.groups:
@@ -948,7 +949,6 @@ def held_out_whitened(problem, values: dict):
         sl = slice(grp.offset, grp.offset + grp.size)
         zr = np.sqrt(((r[sl] / std[sl]) ** 2).reshape(grp.n, m).sum(axis=1))
         z[sl], m_of[sl], label[sl] = np.repeat(zr, m), m, grp.label
-    r, J, Jd, valid = problem.evaluate(values)
     rw, Jw = problem.noise.whiten(r, J, Jd)
     return rw, Jw, z, m_of, label, valid
 
