@@ -496,9 +496,12 @@ class NoiseModel:
         p = self.p
         out = np.zeros(p.n_residuals)
         if self._delta_rows is None:  # the rows of each stream's samples, and which sample
-            rows_of = self._sample_of_row()
-            self._delta_rows = {i: (np.flatnonzero(k >= 0), k[k >= 0])
-                                for i, k in rows_of.items()}
+            self._delta_rows = {}
+            for i, k in self._sample_of_row().items():
+                rows = np.flatnonzero(k >= 0)
+                if len(rows) and rows[-1] - rows[0] + 1 == len(rows):  # one run: a view
+                    rows = slice(int(rows[0]), int(rows[-1]) + 1)
+                self._delta_rows[i] = (rows, k[k >= 0])
         for i, c in p.stream_col.items():
             if i in delta:
                 rows, smp = self._delta_rows[i]
