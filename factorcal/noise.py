@@ -608,14 +608,16 @@ def _chunks(nb: int):
 
 def lower_inverse(L):
     """L^-1 of a stack of lower-triangular matrices (nb, d, d) by forward substitution, row i
-    of L X = I at a time over the whole stack: X_i = (e_i - L_i,:i X_:i) / L_ii. It equals
-    np.linalg.inv(L) to rounding (tests/test_noise.py) in 0.7x its time on the engine's 3,000
-    blocks of 24 (LU does not know L is triangular)."""
+    of L X = I at a time over the whole stack: X_i = (e_i - L_i,:i X_:i) / L_ii, on the lower
+    triangle only. It equals np.linalg.inv(L) to rounding (tests/test_noise.py) in about half
+    its time on the engine's 3,000 blocks of 24 (LU does not know L is triangular)."""
     nb, d, _ = L.shape
     X = np.zeros_like(L)
+    if not d:
+        return X
     inv_diag = 1.0 / np.diagonal(L, axis1=1, axis2=2)
-    for i in range(d):
-        row = -(L[:, i, None, :i] @ X[:, :i, :])[:, 0] if i else np.zeros((nb, d))
-        row[:, i] += 1.0
-        X[:, i, :] = row * inv_diag[:, i, None]
+    X[:, 0, 0] = inv_diag[:, 0]
+    for i in range(1, d):  # X is lower triangular too: row i has its first i + 1 columns
+        X[:, i, :i] = (L[:, i, None, :i] @ X[:, :i, :i])[:, 0] * -inv_diag[:, i, None]
+        X[:, i, i] = inv_diag[:, i]
     return X
