@@ -183,20 +183,31 @@ def main(argv=None) -> int:
                 return _main(args)
         return _main(args)
     except KeyboardInterrupt:
-        # Ctrl-C: the temporary folder is gone (OutputFolder) and the previous one untouched,
-        # unless the new one was already in place when it came
-        if _WRITTEN:
-            print(f"interrupted: {', '.join(f.shown for f in _WRITTEN)} written whole before the "
-                  "interrupt", file=sys.stderr)
-        else:
-            print("interrupted: nothing written, previous result kept", file=sys.stderr)
-        if argv is None:  # the program itself (console script, python -m factorcal)
-            # exit 130 now: CPython would end a process whose interrupt passed through code an
-            # extension ran during an import (pybind11) by SIGINT at exit, handled or not
-            sys.stdout.flush()
-            sys.stderr.flush()
-            os._exit(EXIT_INTERRUPTED)
-        return EXIT_INTERRUPTED
+        return _interrupted(argv)
+    except ImportError as err:
+        # Ctrl-C during an extension's import (pybind11's gtsam) comes out as ImportError
+        # "initialization failed", caused by the KeyboardInterrupt: an interrupt all the same
+        if isinstance(err.__cause__, KeyboardInterrupt) or isinstance(err.__context__,
+                                                                      KeyboardInterrupt):
+            return _interrupted(argv)
+        raise
+
+
+def _interrupted(argv) -> int:
+    """Ctrl-C: the temporary folder is gone (OutputFolder) and the previous one untouched,
+    unless the new one was already in place when it came; one line, exit 130."""
+    if _WRITTEN:
+        print(f"interrupted: {', '.join(f.shown for f in _WRITTEN)} written whole before the "
+              "interrupt", file=sys.stderr)
+    else:
+        print("interrupted: nothing written, previous result kept", file=sys.stderr)
+    if argv is None:  # the program itself (console script, python -m factorcal)
+        # exit 130 now: CPython would end a process whose interrupt passed through code an
+        # extension ran during an import (pybind11) by SIGINT at exit, handled or not
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(EXIT_INTERRUPTED)
+    return EXIT_INTERRUPTED
 
 
 def _main(args) -> int:

@@ -92,12 +92,39 @@ def test_sigint_from_the_terminal_prints_one_line_and_exits_130(tmp_path, datase
     proc = subprocess.Popen([sys.executable, "-m", "factorcal", "calibrate", str(datasets[0]),
                              "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True)
-    time.sleep(1.0)  # importing alone takes longer: the signal lands before anything is written
+    time.sleep(1.0)  # before anything is written (in an import or the solve: both are interrupts)
     proc.send_signal(signal.SIGINT)
     stdout, stderr = proc.communicate(timeout=60)
     assert proc.returncode == EXIT_INTERRUPTED, stderr
     assert stderr.strip().splitlines() == [INTERRUPTED_LINE]
     assert not out.exists() and leftovers(tmp_path) == []
+
+
+def test_an_interrupt_inside_an_extension_import_is_an_interrupt(tmp_path, datasets,
+                                                                monkeypatch, capsys):
+    """Ctrl-C while gtsam (pybind11) initialises surfaces as ImportError("initialization
+    failed") caused by the KeyboardInterrupt (seen with a real SIGINT 0.9 s after the start on
+    a loaded machine: a traceback and exit 1): one line and exit 130 as for any interrupt, and
+    nothing written; an ImportError of its own still propagates."""
+    def interrupted_import(*a, **k):
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt as e:
+            raise ImportError("initialization failed") from e
+
+    monkeypatch.setattr(cli, "_solve", interrupted_import)
+    out = tmp_path / "out"
+    rc = cli.main(["calibrate", str(datasets[0]), "--out", str(out)])
+    assert rc == EXIT_INTERRUPTED
+    assert capsys.readouterr().err.strip().splitlines() == [INTERRUPTED_LINE]
+    assert not out.exists() and leftovers(tmp_path) == []
+
+    def missing(*a, **k):
+        raise ImportError("No module named 'gtsam'")
+
+    monkeypatch.setattr(cli, "_solve", missing)
+    with pytest.raises(ImportError, match="gtsam"):
+        cli.main(["calibrate", str(datasets[0]), "--out", str(out)])
 
 
 def test_a_second_run_into_a_folder_in_use_is_refused(tmp_path, datasets, fast_report, capsys):
