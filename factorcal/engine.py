@@ -695,6 +695,11 @@ class Problem:
             return r, (J if want_jacobian else None), valid, Jd
         return r, (J if want_jacobian else None), valid
 
+    def forget_last_evaluation(self) -> None:
+        """Drop the memo of ``residuals`` (its J is M x P: 80 MB at 10,000 frames), e.g. once a
+        solution is final and the problem is only kept for reporting."""
+        self._memo = None
+
     def point_key(self, values: dict) -> tuple:
         """What an evaluation depends on besides the (constant) data: the unknowns' values and
         the declared time offsets of the interpolated sensors, as bytes."""

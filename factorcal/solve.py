@@ -206,6 +206,7 @@ def _calibrate(dataset, robust, progress, initial=None, offset_evidence=True) ->
         warnings += [e["warning"] for e in evidence.values() if "warning" in e]
     warnings += _plausibility(problem, est, cov)
     problem.noise.freeze(None)  # later users evaluate elsewhere (e.g. at the truth)
+    problem.forget_last_evaluation()  # a solution kept for reporting holds no M x P Jacobian
     return Solution(
         problem=problem,
         values=est,
