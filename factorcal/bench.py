@@ -759,20 +759,27 @@ def seed003_table(res: dict) -> list[str]:
 
 def scaling(frames, repeats: int, workdir: Path) -> list[dict]:
     """Solve + marginals (load, initialise, robust LM, marginals) of the Z-phantom +
-    checkerboard joint graph (rig robotic_us with its flange camera) at each frame count."""
+    checkerboard joint graph (rig robotic_us with its flange camera) at each frame count, and
+    the same solve started from its own solution (``initial=``: what a loop that re-solves
+    after each new pose pays without the closed-form start)."""
     out = []
     for n in frames:
         d = Path(workdir) / f"scale_{n}"
         simulate("robotic_us", d, seed=0, n=n, camera=True)
         ds = load_dataset(d)
-        secs, sol = [], None
+        secs, again, sol = [], [], None
         for _ in range(repeats):
             t0 = time.perf_counter()
             sol = calibrate(ds)
             secs.append(time.perf_counter() - t0)
+            # the same data re-solved from the solution (a live loop's next solve starts where
+            # the last one ended): the closed-form start is skipped, the robust stages run
+            t0 = time.perf_counter()
+            calibrate(ds, initial=sol.values)
+            again.append(time.perf_counter() - t0)
         out.append({"frames": n, "residuals": sol.problem.n_residuals,
                     "variables": len(sol.problem.variables), "seconds": float(np.median(secs)),
-                    "iterations": sol.iterations})
+                    "iterations": sol.iterations, "from_solution_seconds": float(np.median(again))})
     return out
 
 
@@ -808,11 +815,12 @@ def cold_table(row: dict) -> list[str]:
 def scaling_table(rows: list[dict]) -> list[str]:
     lines = ["## Speed: solve + marginals, Z phantom + checkerboard joint graph "
              "(robotic_us with a flange camera: 5 poses, spacing, intrinsics)", "",
-             "| frames | residuals | median seconds | LM iterations (all IRLS rounds) |",
-             "|---|---|---|---|"]
+             "| frames | residuals | median seconds | LM iterations (all IRLS rounds) | "
+             "re-solved from the solution, median seconds |",
+             "|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['frames']} | {r['residuals']} | {r['seconds']:.2f} | "
-                     f"{r['iterations']} |")
+                     f"{r['iterations']} | {r['from_solution_seconds']:.2f} |")
     return lines
 
 
