@@ -13,10 +13,10 @@ from pathlib import Path
 import gtsam
 import numpy as np
 import yaml
-from .distributions import chi2
 
 from factorcal.datasets.rigs import RIGS, simulate
 
+from .distributions import chi2
 from .solve import calibrate
 
 MM = 1e-3

@@ -21,6 +21,7 @@ large to any of the observation's ``n`` rows with probability below ``OUTLIER_FA
 from __future__ import annotations
 
 import numpy as np
+
 from .distributions import chi2
 
 KERNELS = ("huber", "cauchy", "trim", "none")

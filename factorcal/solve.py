@@ -8,10 +8,10 @@ from pathlib import Path
 
 import gtsam
 import numpy as np
-from .distributions import chi2
 from threadpoolctl import ThreadpoolController
 
 from .dataset import load_dataset
+from .distributions import chi2
 from .engine import ROW_DIM, Problem, make_factor, read_values, write_values
 from . import robust as robust_kernels
 from .errors import Finding, InputError
