@@ -1025,7 +1025,8 @@ def _linear_bxp(problem, init, pending, sensor, x_name, parts, misfits):
     # inlier rounds, instead.
     spheres = any(g.kind == "us_sphere" for g, *_ in parts)
     s = np.unique(np.linspace(0, len(A) - 1, min(len(A), BXP_START_ROWS)).round().astype(int))
-    z = robust_lstsq(A[s], b[s], lmeds=not spheres,
+    A_s, b_s = A[s], b[s]
+    z = robust_lstsq(A_s, b_s, lmeds=not spheres,
                      whiten=lambda z, r, rows=slice(None): whitened(z, r, s[rows]))
     if z is None:
         return set()
@@ -1034,8 +1035,8 @@ def _linear_bxp(problem, init, pending, sensor, x_name, parts, misfits):
     # solved again: the other reading of a sweep that hardly turns about the normal
     zf = z.copy()
     zf[0:6] = -z[0:6]
-    rest, *_ = np.linalg.lstsq(A[s][:, :, 6:].reshape(-1, nz - 6),
-                               (b[s] - A[s][:, :, :6] @ zf[:6]).reshape(-1), rcond=None)
+    rest, *_ = np.linalg.lstsq(A_s[:, :, 6:].reshape(-1, nz - 6),
+                               (b_s - A_s[:, :, :6] @ zf[:6]).reshape(-1), rcond=None)
     zf[6:] = rest
     cands.append(("linear BXp turned 180 deg about the image normal", zf))
     costs = [_msac_cost(whitened(zc, np.einsum("nij,j->ni", A, zc) - b)) for _, zc in cands]
