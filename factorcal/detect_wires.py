@@ -147,14 +147,9 @@ class FrameDetection:
     def label(self, labelling: tuple) -> None:
         """Set ``points``, ``residuals`` and ``echo_index`` to ``labelling`` =
         (pattern_order, wire_order) of the lines found (``ok`` becomes True)."""
-        pattern_order, wire_order = labelling
-        rows = range(len(self.lines))
-        rows = rows if pattern_order == "top_to_bottom" else rows[::-1]
-        cols = [0, 1, 2] if wire_order == "left_to_right" else [2, 1, 0]
-        self.points = np.array([self.lines[k, c] for k in rows for c in cols], dtype=float)
-        self.residuals = np.array([self.line_residuals[k, c] for k in rows for c in cols],
-                                  dtype=float)
-        self.echo_index = [self.line_echoes[k][c] for k in rows for c in cols]
+        self.points = arranged(np.asarray(self.lines, dtype=float), labelling)
+        self.residuals = arranged(np.asarray(self.line_residuals, dtype=float), labelling)
+        self.echo_index = [int(i) for i in arranged(np.asarray(self.line_echoes), labelling)]
         self.labelling = tuple(labelling)
         self.ok, self.reason = True, None
 
@@ -656,11 +651,12 @@ def wire_geometry(wires) -> WireGeometry:
 
 
 def arranged(lines: np.ndarray, labelling: tuple) -> np.ndarray:
-    """(3 n, 2) pixels of the lines (n, 3, 2) in wire order under ``labelling``."""
+    """(3 n, 2) pixels of the lines (n, 3, 2) in wire order under ``labelling`` (any per-echo
+    array (n, 3, ...) likewise: its residuals, its echo indices)."""
     pattern_order, wire_order = labelling
     x = lines if pattern_order == "top_to_bottom" else lines[::-1]
     x = x if wire_order == "left_to_right" else x[:, ::-1]
-    return x.reshape(-1, 2)
+    return x.reshape((-1,) + x.shape[2:])
 
 
 def labelling_fit(lines: np.ndarray, geometry: WireGeometry) -> dict:
@@ -728,12 +724,9 @@ def detect_frame(image: np.ndarray, n_patterns: int = 3, params: dict | None = N
     well, or no labelling agrees with the phantom.
     """
     p = _params(_orders_default(params, wires))
-    geometry = _geometry(wires, p)
-    det = _detect_lines(image, n_patterns, p)
+    det = detect_frame_lines(image, n_patterns, params, _geometry(wires, p))
     if det.lines is None:
         return det
-    if geometry is not None:
-        det.fits = labelling_fit(det.lines, geometry)
     cands = _candidates(p)
     if len(cands) == 1:
         lab = cands[0]
