@@ -191,8 +191,8 @@ def _calibrate(dataset, robust, progress, initial=None, offset_evidence=True) ->
     joint = joint + _consider_covariance(problem, est, joint)
     cov = {name: joint[sl, sl] for name, sl in problem.var_cols.items()}
     progress("residual statistics", runs, runs)
-    r, J, valid, Jd = problem.residuals(est, want_noise=True)  # one evaluation for both
-    stats, chi2_value = residual_statistics(problem, est, evaluated=(r, valid, Jd))
+    stats, chi2_value = residual_statistics(problem, est)
+    r, J, _, Jd = problem.residuals(est, want_noise=True)  # the memo's: evaluated once at est
     # the fit's quality, one definition everywhere: the variance factors of the noise levels
     # (factorcal.noise); chi^2 is their sum (the weighted chi^2) and its dof the redundancy
     problem.noise.variance_components(r, J, Jd, inv=problem.noise.frozen)
@@ -403,14 +403,10 @@ def group_label(problem, grp) -> str:
     return f"{label}#{grp.obs.index}" if names.count(label) > 1 else label
 
 
-def residual_statistics(problem: Problem, values: dict, evaluated=None):
+def residual_statistics(problem: Problem, values: dict):
     """Per observation: count, RMS in its own units, whitened RMS, down-weighted and outlier
-    rows; the outliers themselves; and the total (weighted) chi^2. ``evaluated``: (r, valid,
-    Jd) of ``problem.residuals(values, want_noise=True)`` where the caller has them."""
-    if evaluated is None:
-        r, _, valid, Jd = problem.residuals(values, want_jacobian=False, want_noise=True)
-    else:
-        r, valid, Jd = evaluated
+    rows; the outliers themselves; and the total (weighted) chi^2."""
+    r, _, valid, Jd = problem.residuals(values, want_jacobian=False, want_noise=True)
     rw, _ = problem.noise.whiten(r, None, Jd)
     std = problem.noise.std(r, Jd)
     problem.noise.row_sizes(r, Jd)  # the robust scale of every row (outliers are judged by it)
