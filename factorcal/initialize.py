@@ -310,6 +310,12 @@ def _rotation(M):
     return nearest_rotation(M)
 
 
+def _spread(n: int, at_most: int) -> np.ndarray:
+    """Indices of at most ``at_most`` of n samples, evenly spread over them (all when fewer):
+    what a closed form whose cost grows with the samples is given."""
+    return np.unique(np.linspace(0, n - 1, min(n, at_most)).round().astype(int))
+
+
 def _cut(median: float, floor: float | None = None) -> float:
     """The inlier bound of the closed forms: INLIER_CUT robust sigmas (1.4826 x the median
     size); at least ``floor`` where one is given (pixels: MIN_CUT_PX), else a hair above, so
@@ -733,7 +739,7 @@ def _two_unknown_candidates(items, n):
         # OpenCV's closed forms cost grows with the samples (3,030 robot-tracker samples:
         # 65 ms a call): at most CLOSED_FORM_SAMPLES of them, evenly spread; the fit check
         # scores every candidate on all samples
-        w = np.unique(np.linspace(0, n - 1, min(n, CLOSED_FORM_SAMPLES)).round().astype(int))
+        w = _spread(n, CLOSED_FORM_SAMPLES)
         for name, method in ROBOT_WORLD_METHODS.items():
             try:
                 R_y, t_y, R_zx, t_zx = cv2.calibrateRobotWorldHandEye(
@@ -750,7 +756,7 @@ def _two_unknown_candidates(items, n):
         RG, tG = inverse(RM, tM)
         # OpenCV's hand-eye methods take every pair of samples: at most HAND_EYE_SAMPLES
         # of them, evenly spread
-        s = np.unique(np.linspace(0, n - 1, min(n, HAND_EYE_SAMPLES)).round().astype(int))
+        s = _spread(n, HAND_EYE_SAMPLES)
         for name, method in HAND_EYE_METHODS.items():
             try:
                 R_x, t_x = cv2.calibrateHandEye(
@@ -1024,7 +1030,7 @@ def _linear_bxp(problem, init, pending, sensor, x_name, parts, misfits):
     # (one seed of 48: 94 mm off) from the truth. Least squares over all of them, then the
     # inlier rounds, instead.
     spheres = any(g.kind == "us_sphere" for g, *_ in parts)
-    s = np.unique(np.linspace(0, len(A) - 1, min(len(A), BXP_START_ROWS)).round().astype(int))
+    s = _spread(len(A), BXP_START_ROWS)
     A_s, b_s = A[s], b[s]
     z = robust_lstsq(A_s, b_s, lmeds=not spheres,
                      whiten=lambda z, r, rows=slice(None): whitened(z, r, s[rows]))
