@@ -50,6 +50,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from factorcal.factors import _geometry
 from factorcal.lie import se3_log, se3_right_jacobian_inv
 
 KIND = "loop"
@@ -78,7 +79,7 @@ def residual(R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.n
     t = np.asarray(t, dtype=float)
     if R.ndim != 3 or R.shape[1:] != (3, 3) or t.shape != (R.shape[0], 3):
         raise ValueError(f"pose_loop.residual: want R (N,3,3), t (N,3); got {R.shape}, {t.shape}")
-    valid = np.isfinite(R).all(axis=(1, 2)) & np.isfinite(t).all(axis=1)
+    valid = _geometry.finite_rows(R, t)
     # Evaluate invalid rows at the identity so no NaN/inf reaches the maths, then overwrite.
     R_safe = np.where(valid[:, None, None], R, _I3)
     t_safe = np.where(valid[:, None], t, 0.0)
@@ -103,7 +104,7 @@ def measure_pose(R: np.ndarray, t: np.ndarray, want_jacobian: bool = True):
 
     (``T Exp(xi) = Exp(Ad(T) xi) T`` and ``Jr(r)^-1 Ad(T)^-1 = Jl(r)^-1``.) Returns r (N, 6),
     J_left or None, valid (N,)."""
-    valid = np.isfinite(R).all(axis=(1, 2)) & np.isfinite(t).all(axis=1)
+    valid = _geometry.finite_rows(R, t)
     if not valid.all():
         R = np.where(valid[:, None, None], R, _I3)
         t = np.where(valid[:, None], t, 0.0)
