@@ -35,6 +35,15 @@ class _Chi2:
 chi2 = _Chi2()
 
 
+def mean_chi2_band(dof: float, count: float, probability: float) -> tuple[float, float]:
+    """Two-sided band holding ``probability`` of the mean of ``count`` independent chi^2
+    variables of ``dof`` degrees of freedom each (their sum is chi^2 of dof * count): a mean
+    NEES over runs, a chi^2 / dof (dof = 1, count = the degrees of freedom)."""
+    tail = (1 - probability) / 2
+    k = dof * count
+    return chi2.ppf(tail, k) / count, chi2.ppf(1 - tail, k) / count
+
+
 def normal_pdf(x):
     """The standard normal density exp(-x^2 / 2) / sqrt(2 pi)."""
     return np.exp(-0.5 * np.square(x)) / np.sqrt(2.0 * np.pi)

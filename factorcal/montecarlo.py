@@ -16,7 +16,7 @@ import yaml
 
 from factorcal.datasets.rigs import RIGS, simulate
 
-from .distributions import chi2
+from .distributions import mean_chi2_band
 from .solve import calibrate
 
 MM = 1e-3
@@ -58,8 +58,7 @@ def nees(solution, variable, truth) -> float:
 
 def nees_band(dim: int, runs: int, probability: float = NEES_BAND_PROBABILITY):
     """Two-sided band of the mean NEES over ``runs`` independent runs."""
-    tail = (1 - probability) / 2
-    return chi2.ppf(tail, dim * runs) / runs, chi2.ppf(1 - tail, dim * runs) / runs
+    return mean_chi2_band(dim, runs, probability)
 
 
 def run_rig(rig: str, seeds, workdir: Path, **rig_kwargs):

@@ -11,7 +11,7 @@ import numpy as np
 from threadpoolctl import ThreadpoolController
 
 from .dataset import load_dataset
-from .distributions import chi2
+from .distributions import chi2, mean_chi2_band
 from .engine import ROW_DIM, Problem, make_factor, read_values, write_values
 from . import robust as robust_kernels
 from .errors import Finding, InputError
@@ -496,9 +496,8 @@ REFUSE_REJECTED_SHARE = 0.5
 
 def consistency_band(dof: float) -> tuple[float, float]:
     """Variance factor band (lo, hi) of a correct noise level with ``dof`` degrees of freedom."""
-    tail = (1 - CONSISTENCY_PROBABILITY) / 2
-    dof = max(dof, 1e-9)
-    return float(chi2.ppf(tail, dof) / dof), float(chi2.ppf(1 - tail, dof) / dof)
+    lo, hi = mean_chi2_band(1, max(dof, 1e-9), CONSISTENCY_PROBABILITY)  # chi^2 / dof
+    return float(lo), float(hi)
 
 
 def _level_text(value: float, scale: float, unit: str) -> str:

@@ -977,9 +977,7 @@ def consistency(problem, values: dict, cov_cal: np.ndarray) -> dict:
     {label: {rows, outlier_rows}}}``; ``p`` upper-tail probabilities; ``p_noise_scaled`` the
     offset test with both covariances scaled by the refit's chi2/dof where it exceeds 1 (can
     the disagreement be the noise being understated, as the held-out residuals show it?)."""
-    from .distributions import chi2 as chi2_dist
-
-    from .montecarlo import nees_band
+    from .distributions import chi2 as chi2_dist, mean_chi2_band
     from .robust import outlier_bound
 
     rw, Jw, z, m_of, label, valid = held_out_whitened(problem, values)
@@ -1014,16 +1012,16 @@ def consistency(problem, values: dict, cov_cal: np.ndarray) -> dict:
     rank = int(np.linalg.matrix_rank(Jw)) if Jw.size else 0
     offset = max(total - refit, 0.0)
     dof_refit = dof - rank
-    # chi^2 / dof is the mean of dof unit-variance squares: montecarlo's NEES band of dim 1
+    # chi^2 / dof is the mean of dof unit-variance squares
     out.update(dof=dof, chi2=total, chi2_per_dof=total / dof, p=float(chi2_dist.sf(total, dof)),
-               band_per_dof=[float(x) for x in nees_band(1, dof, HELD_OUT_PROBABILITY)])
+               band_per_dof=[float(x) for x in mean_chi2_band(1, dof, HELD_OUT_PROBABILITY)])
     scale2 = refit / dof_refit if dof_refit > 0 else 1.0
     out["refit"] = {"chi2": refit, "dof": dof_refit,
                     "chi2_per_dof": scale2 if dof_refit > 0 else None,
                     "p": float(chi2_dist.sf(refit, dof_refit)) if dof_refit > 0 else None}
     if dof_refit > 0:
-        out["refit"]["band_per_dof"] = [float(x) for x in nees_band(1, dof_refit,
-                                                                    HELD_OUT_PROBABILITY)]
+        out["refit"]["band_per_dof"] = [float(x) for x in mean_chi2_band(
+            1, dof_refit, HELD_OUT_PROBABILITY)]
     out["offset"] = {"chi2": offset, "dof": rank,
                      "p": float(chi2_dist.sf(offset, rank)) if rank else None,
                      "p_noise_scaled": float(chi2_dist.sf(offset / max(scale2, 1.0), rank))
@@ -1477,14 +1475,14 @@ def nees_between(kind: str, values: list, covariances: list,
     band is ``chi2.ppf([tail, 1 - tail], (K - 1) d) / (K - 1)``. Also each pair of
     neighbouring blocks' own NEES. First order (the blocks' differences are small against
     the curvature of SE(3))."""
-    from .montecarlo import nees_band
+    from .distributions import mean_chi2_band
 
     e = [tangent_difference(kind, values[0], v) for v in values]
     W = [np.linalg.inv(C) for C in covariances]
     e_bar = np.linalg.solve(sum(W), sum(w @ x for w, x in zip(W, e)))
     q = float(sum((x - e_bar) @ w @ (x - e_bar) for w, x in zip(W, e)))
     K, d = len(values), len(e[0])
-    band = [float(x) for x in nees_band(d, K - 1, probability)]  # the mean of K - 1 NEES
+    band = [float(x) for x in mean_chi2_band(d, K - 1, probability)]  # the mean of K - 1 NEES
     pairs = []
     for j in range(K - 1):
         x = tangent_difference(kind, values[j], values[j + 1])

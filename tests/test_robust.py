@@ -155,7 +155,7 @@ def test_chi2_from_incomplete_gamma_equals_scipy_stats():
     the CLI's start) gives scipy.stats.chi2's tails and quantiles, and the normal density."""
     from scipy import stats
 
-    from factorcal.distributions import chi2, normal_pdf
+    from factorcal.distributions import chi2, mean_chi2_band, normal_pdf
 
     x = np.array([1e-6, 0.1, 0.5, 1.0, 3.0, 10.0, 40.0, 150.0])
     q = np.array([1e-12, 1e-6, 0.001, 0.05, 0.5, 0.95, 0.999])
@@ -165,3 +165,8 @@ def test_chi2_from_incomplete_gamma_equals_scipy_stats():
         np.testing.assert_allclose(chi2.ppf(q, k), stats.chi2.ppf(q, k), rtol=1e-12)
         np.testing.assert_allclose(chi2.isf(q, k), stats.chi2.isf(q, k), rtol=1e-12)
     np.testing.assert_allclose(normal_pdf(x - 3.0), stats.norm.pdf(x - 3.0), rtol=1e-14)
+    # the band of a mean of chi^2 variables (NEES over runs, chi^2 / dof): scipy's quantiles
+    for d, n, p in ((6, 16, 0.99), (1, 250.5, 0.998), (3, 1, 0.95)):
+        lo, hi = mean_chi2_band(d, n, p)
+        np.testing.assert_allclose([lo, hi], stats.chi2.ppf([(1 - p) / 2, (1 + p) / 2], d * n) / n,
+                                   rtol=1e-12)
