@@ -33,7 +33,8 @@ the whole frame (:func:`find_echoes`): a blurred pixel can exceed the threshold 
 above it, so the blur, threshold, closing and components are computed exactly, but only there,
 in one mosaic of those windows. The frame's background floor (``threshold_snr``) is taken as 0
 where that is provable (a black background, as PLUS's frames have); on speckled B-mode frames,
-where the floor sets the threshold, the whole frame is blurred for it first. The output is the
+where the floor sets the threshold, it is measured on the whole frame first (a uint8 blur and
+its quartiles from a histogram of grey levels, :func:`order_percentiles`). The output is the
 whole-frame computation's (:func:`find_echoes_reference`, kept as the definition and tested
 against it), on PLUS's 188 + 190 frames the same as before the windows.
 """
@@ -204,14 +205,69 @@ def _threshold(blur_peak: float, p: dict, snr_level: float | None) -> float:
     return thr
 
 
-def _snr_level(blur: np.ndarray, p: dict) -> float | None:
-    """The background floor ``median + threshold_snr * spread`` of the blurred frame's even
-    pixels, spread = (75th - 50th percentile) / 0.674 (None when ``threshold_snr`` is None or
-    the frame is empty)."""
-    if p["threshold_snr"] is None or not blur.size:
+def _snr_level(img: np.ndarray, p: dict) -> float | None:
+    """The background floor ``median + threshold_snr * spread`` of the frame blurred to
+    ``blur_sigma``, read at its even pixels, spread = (75th - 50th percentile) / 0.674 (None
+    when ``threshold_snr`` is None or the frame is empty). The blur is OpenCV's uint8 -> float32
+    filter (:func:`_blur_u8`): 7x faster than blurring the frame as float32, and equal to that
+    blur wherever a vector lane computes it (a frame 640 wide: every pixel), to 3e-5 grey
+    elsewhere; this statistic is defined on it, for the windows and the whole-frame reference
+    alike."""
+    if p["threshold_snr"] is None or not img.size:
         return None
-    med, q75 = np.percentile(blur[::2, ::2], [50.0, 75.0])
+    s = float(p["blur_sigma"])
+    even = (_blur_u8(img, s) if s > 0 else img.astype(np.float32))[::2, ::2]
+    med, q75 = order_percentiles(even, (50.0, 75.0))
     return float(med) + float(p["threshold_snr"]) * float(q75 - med) / 0.6745
+
+
+def _blur_u8(img: np.ndarray, sigma: float) -> np.ndarray:
+    """A uint8 frame blurred to ``sigma`` (px) with GaussianBlur's float32 kernel and border,
+    as float32, by OpenCV's uint8 -> float32 separable filter."""
+    k = cv2.getGaussianKernel(2 * _blur_radius(sigma) + 1, sigma, cv2.CV_32F)
+    return cv2.sepFilter2D(img, cv2.CV_32F, k, k)
+
+
+def order_percentiles(values: np.ndarray, qs) -> list:
+    """``np.percentile(values, list(qs))`` (linear interpolation; finite values of a range under
+    2^16) by two order statistics per q: the values are binned by their floor (one histogram),
+    and only the bins that hold an order statistic are sorted. The same numbers (the two
+    order statistics and numpy's own interpolation between them, tests/test_detect_wires.py) in
+    a quarter of the time on a frame's 76,800 even pixels."""
+    v = np.asarray(values)  # any strides: nothing below copies it
+    n = v.size
+    if n == 0 or v.dtype.kind != "f":
+        return list(np.percentile(v, list(qs)))
+    lo = np.floor(v.min())
+    span = float(v.max()) - lo if np.isfinite(lo) else np.inf
+    if not span < 2 ** 16:
+        return list(np.percentile(v, list(qs)))
+    if span < 256:  # grey levels: uint8 bins, counted by OpenCV (a third of bincount's time)
+        bins = (v - lo if lo else v).astype(np.uint8).reshape(-1)
+        counts = cv2.calcHist([bins], [0], None, [256], [0, 256]).ravel().astype(np.intp)
+    else:
+        bins = (v - lo).astype(np.intp).reshape(-1)
+        counts = np.bincount(bins)
+    cum = np.cumsum(counts)
+    cache: dict = {}
+
+    def kth(k):  # the k-th smallest value (0-based)
+        b = int(np.searchsorted(cum, k, side="right"))
+        if b not in cache:
+            cache[b] = np.sort(v.reshape(-1)[bins == b] if v.ndim == 1 else
+                               v[(bins == b).reshape(v.shape)])
+        return cache[b][k - (int(cum[b - 1]) if b else 0)]
+
+    out = []
+    for q in qs:
+        at = float(q) / 100.0 * (n - 1)  # numpy's virtual index
+        i = int(np.floor(at))
+        a, b = kth(i), kth(min(i + 1, n - 1))
+        # numpy's linear interpolation (_lerp) as it runs for a float array and a list of q:
+        # the difference in the array's dtype, the rest in float64, from the nearer end
+        t, diff = at - i, float(b - a)
+        out.append(np.float64(float(a) + diff * t if t < 0.5 else float(b) - diff * (1.0 - t)))
+    return out
 
 
 def find_echoes_reference(image: np.ndarray, params: dict | None = None
@@ -224,7 +280,7 @@ def find_echoes_reference(image: np.ndarray, params: dict | None = None
     s = float(p["blur_sigma"])
     blur = cv2.GaussianBlur(f, (0, 0), s) if s > 0 else f
     peak = float(blur.max()) if blur.size else 0.0
-    thr = _threshold(peak, p, _snr_level(blur, p))
+    thr = _threshold(peak, p, _snr_level(img, p))
     _, mask = cv2.threshold(blur, thr, 255, cv2.THRESH_BINARY)
     mask = mask.astype(np.uint8)
     r = int(p["close_radius"])
@@ -307,8 +363,8 @@ def _find_echoes_windowed(img: np.ndarray, p: dict, u0: int, v0: int):
     interact through the closing. The peak of the blurred frame, when it is above the floor,
     lies in a window; when it is not, the threshold is the floor either way. The background
     floor (``threshold_snr``) is only taken as 0 where :func:`_background_black` proves it;
-    elsewhere (speckle) the whole frame is blurred for it, it raises the floor, and the
-    windows take their blur from that frame. None where the candidates are not sparse (the
+    elsewhere (speckle) it is measured on the whole frame (:func:`_snr_level`) and raises the
+    floor. None where the candidates are not sparse (the
     caller's fallback: the whole frame)."""
     H, W = img.shape
     s = float(p["blur_sigma"])
@@ -318,12 +374,12 @@ def _find_echoes_windowed(img: np.ndarray, p: dict, u0: int, v0: int):
         return None
     rk = _blur_radius(s)
     pool = _max_pool2(img)  # one pass over the frame: the max of each 2 x 2 block
-    frame_blur, snr_level = None, None
+    snr_level = None
     if not _background_black(pool, p, rk):
-        # speckle: the background floor may set the threshold, and needs the whole frame's
-        # blur; the components are still found in windows, from that blur
-        frame_blur = cv2.GaussianBlur(img.astype(np.float32), (0, 0), s)
-        snr_level = _snr_level(frame_blur, p)
+        # speckle: the background floor may set the threshold (it raises the candidates' floor
+        # too); it is a statistic of the whole frame's blur, the components are still found
+        # in windows
+        snr_level = _snr_level(img, p)
         floor = max(floor, snr_level)
     _, cand = cv2.threshold(pool, floor - 1.0, 255, cv2.THRESH_BINARY,
                             dst=_scratch("candidates", pool.shape))
@@ -351,15 +407,9 @@ def _find_echoes_windowed(img: np.ndarray, p: dict, u0: int, v0: int):
     valid = np.zeros(mosaic.shape, np.uint8)
     borders = any(y0 == 0 or y1 == H or x0 == 0 or x1 == W for (y0, y1, x0, x1) in windows)
     outside = np.zeros(mosaic.shape, np.uint8) if borders else None  # beyond the frame's edge
-    if frame_blur is not None:
-        blur = np.zeros(mosaic.shape, np.float32)
     for (y0, y1, x0, x1), h, w, (oy, ox) in zip(windows, heights, widths, at):
-        if frame_blur is None:
-            mosaic[oy:oy + h, ox:ox + w] = _raw_crop(img, y0 - margin, y1 + margin,
-                                                     x0 - margin, x1 + margin)
-        else:  # the whole frame's blur in the window (the margins are masked out anyway)
-            blur[oy + margin:oy + h - margin, ox + margin:ox + w - margin] = \
-                frame_blur[y0:y1, x0:x1]
+        mosaic[oy:oy + h, ox:ox + w] = _raw_crop(img, y0 - margin, y1 + margin,
+                                                 x0 - margin, x1 + margin)
         valid[oy + margin:oy + h - margin, ox + margin:ox + w - margin] = 255
         if borders:
             if y0 == 0:
@@ -377,11 +427,10 @@ def _find_echoes_windowed(img: np.ndarray, p: dict, u0: int, v0: int):
     shift_x = np.array([w[2] for w in windows]) - left
     bottom = top + np.array(heights) - 2 * margin
     right = left + np.array(widths) - 2 * margin
-    if frame_blur is None:
-        blur = cv2.GaussianBlur(mosaic.astype(np.float32), (0, 0), s)
-        peak = cv2.minMaxLoc(blur, mask=valid)[1]
-    else:
-        peak = float(frame_blur.max())
+    blur = cv2.GaussianBlur(mosaic.astype(np.float32), (0, 0), s)
+    # the frame's peak where it is above the floor (a pixel there lies in a window); where it
+    # is not, the threshold is the floor whichever peak is taken
+    peak = cv2.minMaxLoc(blur, mask=valid)[1]
     thr = _threshold(float(peak), p, snr_level)
     _, above = cv2.threshold(blur, thr, 255, cv2.THRESH_BINARY)
     above = cv2.bitwise_and(above.astype(np.uint8), valid)

@@ -15,9 +15,9 @@ import yaml
 from factorcal.cli import main
 from factorcal.dataset import load_dataset
 from factorcal.errors import InputError
-from factorcal.detect_wires import (LABELLINGS, detect_frame, detect_sequence, find_echoes,
-                                    find_echoes_reference, labelling_fit, wire_geometry,
-                                    write_observations)
+from factorcal.detect_wires import (LABELLINGS, _blur_u8, detect_frame, detect_sequence,
+                                    find_echoes, find_echoes_reference, labelling_fit,
+                                    order_percentiles, wire_geometry, write_observations)
 from factorcal.plus import import_plus, read_config, read_sequence
 
 from plus_data import (  # noqa: E402
@@ -265,6 +265,32 @@ def test_windows_give_the_whole_frame_echoes():
     b, thr_b = find_echoes_reference(speckle)
     assert thr_b > 90  # the background floor sets the threshold
     _same_echoes(a, thr_a, b, thr_b)
+
+
+def test_order_percentiles_are_numpys():
+    """The background floor's quartiles by histogram and two order statistics equal
+    np.percentile bit for bit: float32 and float64, ties, quarter and odd fractions, strided
+    views, a wide range (the bincount bins) and a range no bins cover (numpy itself)."""
+    rng = np.random.default_rng(5)
+    cases = [rng.uniform(0, 255, 76800).astype(np.float32)[::3],
+             rng.integers(0, 6, 999).astype(np.float32),  # ties across the order statistics
+             rng.normal(100, 30, 1001), rng.normal(0, 3000, 513), np.array([7.5]),
+             np.array([1e300, -1e300, 0.0]),
+             rng.uniform(0, 255, (48, 64)).astype(np.float32)[::2, ::2]]
+    for v in cases:
+        for qs in ([50.0, 75.0], [0.0, 12.5, 33.3, 99.0, 100.0]):
+            want = np.percentile(v, qs)
+            got = np.array(order_percentiles(v, qs))
+            assert got.dtype == want.dtype and np.array_equal(got, want), (v[:4], qs)
+
+
+def test_uint8_blur_is_the_float_blur_on_a_640_wide_frame():
+    """The floor's blur (uint8 -> float32 filter) equals GaussianBlur of the frame as float32
+    on a 640-wide frame, every pixel (one vector lane or another computes each)."""
+    img = np.random.default_rng(2).integers(0, 256, (480, 640)).astype(np.uint8)
+    for sigma in (1.0, 1.5):
+        assert np.array_equal(_blur_u8(img, sigma),
+                              cv2.GaussianBlur(img.astype(np.float32), (0, 0), sigma))
 
 
 @needs_data
