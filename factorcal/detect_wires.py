@@ -729,20 +729,30 @@ def labelling_fit(lines: np.ndarray, geometry: WireGeometry) -> dict:
     s = float(Q[0].std()) or 1.0
     w = np.concatenate([(Q - m) / s, np.ones((len(LABELLINGS), J, 1))], axis=2)  # (4, J, 3)
     Pa = np.einsum("jkl,jl->jk", geometry.P, geometry.a)
-    N = np.einsum("hja,hjb,jkl->hakbl", w, w, geometry.P).reshape(-1, 9, 9)
+    # N_h = sum_j (w_hj w_hj^T) kron P_j, all four labellings at once (P_j symmetric)
+    ww = w[:, :, :, None] * w[:, :, None, :]  # (4, J, 3, 3)
+    N = np.tensordot(ww.transpose(0, 2, 3, 1).reshape(-1, J),
+                     geometry.P.reshape(J, 9), axes=1)  # (4 * 9, 9): (h, a, b), (k, l)
+    N = N.reshape(len(LABELLINGS), 3, 3, 3, 3).transpose(0, 1, 3, 2, 4).reshape(-1, 9, 9)
     r = np.einsum("hja,jk->hak", w, Pa).reshape(-1, 9)
+    try:
+        Z = np.linalg.solve(N, r[..., None])[..., 0]
+        solved = np.ones(len(LABELLINGS), bool)
+    except np.linalg.LinAlgError:  # one labelling's fit is degenerate: each on its own
+        Z, solved = np.zeros((len(LABELLINGS), 9)), np.zeros(len(LABELLINGS), bool)
+        for h in range(len(LABELLINGS)):
+            try:
+                Z[h], solved[h] = np.linalg.solve(N[h], r[h]), True
+            except np.linalg.LinAlgError:
+                pass
+    C = Z.reshape(-1, 3, 3)  # rows: c1 s, c2 s, t (in the normalised pixels)
+    e = np.einsum("jkl,hjl->hjk", geometry.P, w @ C - geometry.a)
+    spacing = np.sqrt(np.linalg.norm(C[:, 0], axis=1) * np.linalg.norm(C[:, 1], axis=1)) / s
+    rms = np.sqrt(np.sum(e * e, axis=(1, 2)) / J)
     out = {}
     for h, lab in enumerate(LABELLINGS):
-        try:
-            z = np.linalg.solve(N[h], r[h])
-        except np.linalg.LinAlgError:
-            out[lab] = float("nan")
-            continue
-        C = z.reshape(3, 3)  # rows: c1 s, c2 s, t (in the normalised pixels)
-        e = np.einsum("jkl,jl->jk", geometry.P, w[h] @ C - geometry.a)
-        spacing = np.sqrt(np.linalg.norm(C[0]) * np.linalg.norm(C[1])) / s
-        rms = np.sqrt(np.sum(e * e) / J)
-        out[lab] = float(rms / spacing) if spacing > 0 and np.isfinite(rms) else float("nan")
+        ok = solved[h] and spacing[h] > 0 and np.isfinite(rms[h])
+        out[lab] = float(rms[h] / spacing[h]) if ok else float("nan")
     return out
 
 
