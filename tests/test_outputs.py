@@ -92,7 +92,13 @@ def test_sigint_from_the_terminal_prints_one_line_and_exits_130(tmp_path, datase
     proc = subprocess.Popen([sys.executable, "-m", "factorcal", "calibrate", str(datasets[0]),
                              "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True)
-    time.sleep(1.0)  # before anything is written (in an import or the solve: both are interrupts)
+    # at 1.0 s (in an import or the solve: both are interrupts), or as soon as the output's
+    # staging folder and lock appear, whichever comes first: a fast machine finishes this small
+    # job in about a second, and the signal must come before the folder is in place
+    deadline = time.monotonic() + 1.0
+    while time.monotonic() < deadline and not leftovers(tmp_path) and proc.poll() is None:
+        time.sleep(0.005)
+    assert proc.poll() is None, "the job ended before the signal could be sent"
     proc.send_signal(signal.SIGINT)
     stdout, stderr = proc.communicate(timeout=60)
     assert proc.returncode == EXIT_INTERRUPTED, stderr
