@@ -674,21 +674,31 @@ class Problem:
         The last point's evaluation is remembered (J and J_d read-only, r a copy): the solve
         asks for the same point several times in a row (a refresh that only checks the stop,
         then the next stage's refresh; at the solution the whitening, the linearisation, the
-        residual statistics and the variance components), and a request for more than the memo
-        holds evaluates everything asked at that point once. The memo holds the residuals
+        residual statistics and the variance components), and a request for a Jacobian the memo
+        lacks evaluates that one only. The memo holds the residuals
         before ``stream_offset`` (subtracted on return) and is dropped when the stream samples
         move (``stream_delta``)."""
         key = self.point_key(values)
         memo = self._memo if self._memo is not None and self._memo[0] == key else None
-        if memo is None or (want_jacobian and memo[2] is None) or (
-                want_noise and memo[3] is None):
-            wj = want_jacobian or (memo is not None and memo[2] is not None)
-            wn = want_noise or (memo is not None and memo[3] is not None)
-            r, J, Jd, valid = self._evaluate(values, merge=True, want_jacobian=wj or wn,
-                                             want_parameters=wj, want_noise=wn, offset=False)
+        if memo is None:
+            r, J, Jd, valid = self._evaluate(values, merge=True,
+                                             want_jacobian=want_jacobian or want_noise,
+                                             want_parameters=want_jacobian,
+                                             want_noise=want_noise, offset=False)
             for a in (J, Jd, valid):
                 a.flags.writeable = False
-            memo = self._memo = (key, r, J if wj else None, Jd if wn else None, valid)
+            memo = self._memo = (key, r, J if want_jacobian else None,
+                                 Jd if want_noise else None, valid)
+        elif (want_jacobian and memo[2] is None) or (want_noise and memo[3] is None):
+            # the same point, a Jacobian the memo lacks: only that one is evaluated (its r and
+            # validity are the memo's, computed the same way)
+            add_J, add_Jd = want_jacobian and memo[2] is None, want_noise and memo[3] is None
+            _, J, Jd, _ = self._evaluate(values, merge=True, want_jacobian=True,
+                                         want_parameters=add_J, want_noise=add_Jd, offset=False)
+            for a in (J, Jd):
+                a.flags.writeable = False
+            memo = self._memo = (key, memo[1], J if add_J else memo[2], Jd if add_Jd else memo[3],
+                                 memo[4])
         _, r, J, Jd, valid = memo
         r = r - self.stream_offset if self.stream_offset is not None else r.copy()
         if want_noise:

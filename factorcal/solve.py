@@ -148,6 +148,10 @@ def _calibrate(dataset, robust, progress, initial=None, offset_evidence=True) ->
             # fixed too (NoiseModel.refresh); the closed-form start's misfit is no evidence
             # about the samples, so they move only from the first LM solution on
             est = read_values(problem, values)
+            if runs == 0:
+                # the start's refresh needs J_d and the unobservability check right after it
+                # J at the same point: one evaluation of both (the memo keeps it)
+                problem.residuals(est, want_jacobian=True, want_noise=True)
             *_, stopped = problem.noise.refresh(
                 est, lambda z, m: robust_kernels_weights(z, m, kernel), correct=runs > 0,
                 estimate=runs > 0, stop=lambda change, level_change: round_ > 0 and (
@@ -164,6 +168,9 @@ def _calibrate(dataset, robust, progress, initial=None, offset_evidence=True) ->
                                      singular_only=True)
                 initial_error = graph.error(values)
             progress(f"solving ({kernel}, round {round_ + 1})", runs, None)
+            # LM asks for the start's cost, then its linearisation: the linearisation first
+            # (it holds the cost) spares the residual-only evaluation before it
+            batched.linearize(read_values(problem, values))
             new_values, n_it = _levenberg_marquardt(graph, values)
             step = _step_in_sigma(problem, values, new_values)
             values = new_values
