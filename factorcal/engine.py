@@ -68,7 +68,7 @@ from factorcal.factors import REGISTRY, ROW_DIM, pose_loop
 from factorcal.factors._geometry import left_jacobian, transform
 
 from .errors import Finding, InputError
-from .frames import Chain, FrameGraph
+from .frames import Chain, FrameGraph, stream_patterns
 from .lie import adjoint, compose, inverse, se3_exp, se3_log
 from .noise import NoiseModel
 
@@ -288,8 +288,7 @@ class Problem:
                 active = g.covering_streams(obs.t[order] + sensor.time_offset)
             else:
                 active = g.active_streams(obs.t[order])
-            patterns, inverse_idx = np.unique(active, axis=0, return_inverse=True)
-            inverse_idx = np.asarray(inverse_idx).reshape(-1)
+            patterns, inverse_idx = stream_patterns(active)
             dropped = 0
             for k, pattern in enumerate(patterns):
                 rows = order[np.flatnonzero(inverse_idx == k)]
@@ -342,8 +341,7 @@ class Problem:
             return
         times = np.unique(np.concatenate([g.edge(i).stream.t for i in g.streams]))
         active = g.active_streams(times)
-        patterns, inverse_idx = np.unique(active, axis=0, return_inverse=True)
-        inverse_idx = np.asarray(inverse_idx).reshape(-1)
+        patterns, inverse_idx = stream_patterns(active)
         by_cycle: dict[Chain, list] = {}
         for k, pattern in enumerate(patterns):
             streams = tuple(s for s, on in zip(g.streams, pattern) if on)

@@ -74,6 +74,7 @@ import numpy as np
 
 from .dataset import UNIT_SCALE
 from .errors import Finding, InputError
+from .frames import stream_patterns
 from .lie import compose, inverse, se3_exp, se3_log, so3_log
 
 VALIDATION_FORMAT = "factorcal-validation/1"
@@ -533,8 +534,7 @@ def _row_chains(graph, obs, a: str, b: str, dt: float | None = None):
     if active.shape[1] == 0:
         patterns, inv = np.zeros((1, 0), bool), np.zeros(len(obs.t), int)
     else:
-        patterns, inv = np.unique(active, axis=0, return_inverse=True)
-        inv = np.asarray(inv).reshape(-1)
+        patterns, inv = stream_patterns(active)
     for k, pattern in enumerate(patterns):
         rows = np.flatnonzero(inv == k)
         streams = tuple(s for s, on in zip(graph.streams, pattern) if on)
@@ -717,8 +717,7 @@ def _covered_rows(graph, ds, obs, est: _Estimates, skipped):
     if dt is None:
         return obs
     sensor, target = ds.sensors[obs.sensor], ds.targets[obs.target]
-    patterns, inv = np.unique(graph.covering_streams(obs.t + dt), axis=0, return_inverse=True)
-    inv = np.asarray(inv).reshape(-1)
+    patterns, inv = stream_patterns(graph.covering_streams(obs.t + dt))
     keep = np.zeros(len(obs), bool)
     for k, pattern in enumerate(patterns):
         streams = tuple(s for s, on in zip(graph.streams, pattern) if on)

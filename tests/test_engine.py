@@ -14,6 +14,7 @@ from scipy.stats import chi2
 from factorcal.dataset import load_dataset
 from factorcal.datasets.rigs import RIGS, simulate
 from factorcal.engine import Problem
+from factorcal.frames import stream_patterns
 from factorcal.factors import us_point
 from factorcal.initialize import initial_values
 from factorcal.lie import compose, se3_exp
@@ -231,3 +232,18 @@ def test_ignoring_stream_noise_is_detected_by_nees(tmp_path):
         nees.append(err @ np.linalg.solve(sol.covariance["T_probe_marker_image"], err))
     upper = chi2.ppf(0.995, dim * n_seeds) / n_seeds
     assert np.mean(nees) > 3 * upper
+
+
+def test_stream_patterns_are_numpys_row_unique():
+    """The packed-integer unique of active-stream rows gives numpy's ``unique(axis=0)``: the
+    same patterns in the same order and the same row indices, for 1 to 62 streams (and numpy's
+    own answer beyond)."""
+    rng = np.random.default_rng(3)
+    for n_streams in (1, 2, 5, 17, 62, 63):
+        for share in (0.1, 0.5, 0.9):
+            active = rng.random((500, n_streams)) < share
+            active[::7] = active[0]  # repeated patterns
+            want_p, want_i = np.unique(active, axis=0, return_inverse=True)
+            got_p, got_i = stream_patterns(active)
+            assert got_p.dtype == bool and np.array_equal(got_p, want_p)
+            assert np.array_equal(got_i, np.asarray(want_i).reshape(-1))
