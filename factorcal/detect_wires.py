@@ -234,7 +234,7 @@ def order_percentiles(values: np.ndarray, qs) -> list:
     and only the bins that hold an order statistic are sorted. The same numbers (the two
     order statistics and numpy's own interpolation between them, tests/test_detect_wires.py) in
     a quarter of the time on a frame's 76,800 even pixels."""
-    v = np.asarray(values)  # any strides: nothing below copies it
+    v = np.ascontiguousarray(values).reshape(-1)  # one copy: the passes below read it 4x
     n = v.size
     if n == 0 or v.dtype.kind != "f":
         return list(np.percentile(v, list(qs)))
@@ -243,10 +243,10 @@ def order_percentiles(values: np.ndarray, qs) -> list:
     if not span < 2 ** 16:
         return list(np.percentile(v, list(qs)))
     if span < 256:  # grey levels: uint8 bins, counted by OpenCV (a third of bincount's time)
-        bins = (v - lo if lo else v).astype(np.uint8).reshape(-1)
+        bins = (v - lo if lo else v).astype(np.uint8)
         counts = cv2.calcHist([bins], [0], None, [256], [0, 256]).ravel().astype(np.intp)
     else:
-        bins = (v - lo).astype(np.intp).reshape(-1)
+        bins = (v - lo).astype(np.intp)
         counts = np.bincount(bins)
     cum = np.cumsum(counts)
     cache: dict = {}
@@ -254,8 +254,7 @@ def order_percentiles(values: np.ndarray, qs) -> list:
     def kth(k):  # the k-th smallest value (0-based)
         b = int(np.searchsorted(cum, k, side="right"))
         if b not in cache:
-            cache[b] = np.sort(v.reshape(-1)[bins == b] if v.ndim == 1 else
-                               v[(bins == b).reshape(v.shape)])
+            cache[b] = np.sort(v[bins == b])
         return cache[b][k - (int(cum[b - 1]) if b else 0)]
 
     out = []
