@@ -38,6 +38,7 @@ from __future__ import annotations
 import csv
 import io
 import math
+import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -601,11 +602,10 @@ class _Table:
 
     def floats(self, name: str) -> np.ndarray:
         i = self.column_index(name)
-        cells = [r[i] for r in self.rows]
         try:
-            vals = np.array([float(c) for c in cells], dtype=float)
+            vals = np.array([float(r[i]) for r in self.rows], dtype=float)
         except ValueError:
-            for c, ln in zip(cells, self.lines):
+            for c, ln in zip((r[i] for r in self.rows), self.lines):
                 try:
                     float(c)
                 except ValueError:
@@ -616,7 +616,7 @@ class _Table:
         if bad.any():
             k = int(np.argmax(bad))
             raise InputError(self.file, f"line {self.lines[k]}, column {name}", "a finite number",
-                             cells[k].strip())
+                             self.rows[k][i].strip())
         return vals
 
     def indices(self, name: str, count: int, what: str) -> np.ndarray:
@@ -674,8 +674,8 @@ def _read_table(root: Path, rel: str, ref_ctx: _Ctx, ref_field: str) -> _Table:
                     raise InputError(rel, "line 1", "a header row naming the columns",
                                      _Shown("a blank line" if not any(header) else "a multi-line header"))
                 continue
-            if not row or not any(c.strip() for c in row):
-                continue  # blank line
+            if not row or (not row[0].strip() and not any(c.strip() for c in row)):
+                continue  # blank line (a first cell with text settles it for most rows)
             if len(row) != len(header):
                 raise InputError(rel, f"line {reader.line_num}",
                                  f"{len(header)} comma-separated fields, as in the header",
@@ -1249,21 +1249,25 @@ def _images(ctx: _Ctx, root: Path, v) -> Path:
     if not p.exists():
         raise ctx.err("images", _IMAGES_WHAT, _Shown(f"{rel!r}, which does not exist"))
     if p.is_dir():
-        pngs = [f for f in p.iterdir() if f.suffix.lower() == ".png" and f.is_file()]
+        # names, not Paths (their sort order within one folder is the names'), and the
+        # directory entries' own file type (no stat per frame)
+        with os.scandir(p) as entries:
+            pngs = sorted(e.name for e in entries
+                          if os.path.splitext(e.name)[1].lower() == ".png" and e.is_file())
         if not pngs:
             raise ctx.err("images", _IMAGES_WHAT, _Shown(f"{rel!r}, a folder without PNG files"))
-        for f in sorted(pngs):
+        for name in pngs:
             try:
-                ok = math.isfinite(float(f.stem))
+                ok = math.isfinite(float(os.path.splitext(name)[0]))
             except ValueError:
                 ok = False
             if not ok:
                 raise ctx.err("images", "PNG files named by their timestamp in seconds "
-                              "(e.g. 12.345.png)", _Shown(f"{rel}/{f.name}"))
-            with open(f, "rb") as fh:  # the signature only: cheap for thousands of frames
+                              "(e.g. 12.345.png)", _Shown(f"{rel}/{name}"))
+            with open(os.path.join(p, name), "rb") as fh:  # the signature only
                 magic = fh.read(len(PNG_SIGNATURE))
             if magic != PNG_SIGNATURE:
-                raise InputError(f"{rel}/{f.name}", "images",
+                raise InputError(f"{rel}/{name}", "images",
                                  "a PNG image (file signature 89 50 4E 47 0D 0A 1A 0A)",
                                  _Shown("a file that is not a PNG image"))
         return p
