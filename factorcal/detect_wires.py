@@ -1010,12 +1010,15 @@ def tracking_choice(labellings: list, dets: list[FrameDetection], R_target_x: np
     if len(lines) < 3:
         return None, None
     scores, rows_of_x = {}, {}
+    stacked = np.array([d.lines for d in lines])  # (F, n, 3, 2), as arranged() takes one
+    PR = np.einsum("jkl,flm->fjkm", geometry.P, R_target_x)  # (F, J, 3, 3): every labelling's
     for lab in labellings:
-        Q = np.array([arranged(d.lines, lab) for d in lines])  # (F, J, 2)
+        pattern_order, wire_order = lab  # arranged(), on all frames at once
+        Q = stacked if pattern_order == "top_to_bottom" else stacked[:, ::-1]
+        Q = (Q if wire_order == "left_to_right" else Q[:, :, ::-1]).reshape(len(lines), -1, 2)
         m = Q.reshape(-1, 2).mean(axis=0)
         s = float(Q.reshape(-1, 2).std()) or 1.0
         w = np.concatenate([(Q - m) / s, np.ones(Q.shape[:2] + (1,))], axis=2)  # (F, J, 3)
-        PR = np.einsum("jkl,flm->fjkm", geometry.P, R_target_x)  # (F, J, 3, 3)
         A = np.einsum("fjkm,fja->fjkam", PR, w).reshape(-1, 3, 9)
         b = np.einsum("jkl,fjl->fjk", geometry.P,
                       geometry.a[None] - p_target_x[:, None, :]).reshape(-1, 3)
