@@ -724,3 +724,31 @@ def test_markdown_blocks_are_separated_by_blank_lines(reports, held_out):
                 assert line.startswith("|"), (md, k, line)
             if line.startswith("|") and prev.strip():
                 assert prev.startswith("|"), (md, k, line)
+
+
+def test_png_is_savefigs_tight_crop_byte_for_byte():
+    """The report's PNGs are cropped to the figure's tight box from the renderer: the same
+    bytes as ``savefig(bbox_inches="tight")``, which draws and encodes the figure twice, for a
+    figure with a colorbar and annotations and one with a legend outside the axes."""
+    import io
+
+    from factorcal.report_html import _plt, _png
+
+    plt = _plt()
+
+    def figures():
+        fig, ax = plt.subplots(figsize=(5.0, 3.6))
+        im = ax.imshow(np.arange(48.0).reshape(6, 8), cmap="viridis")
+        ax.annotate("a label", (7.0, 5.0), ha="right", bbox={"boxstyle": "round", "fc": "w"})
+        fig.colorbar(im, ax=ax, label="sigma (mm)")
+        ax.set_title("two\nlines")
+        fig2, ax2 = plt.subplots(figsize=(6.4, 3.0))
+        ax2.plot([0, 1, 2], [1, 0, 2], label="a long legend entry")
+        ax2.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0))
+        return fig, fig2
+
+    for ours, tight in zip(figures(), figures()):
+        buf = io.BytesIO()
+        tight.savefig(buf, format="png", dpi=100, bbox_inches="tight")
+        plt.close(tight)
+        assert _png(ours) == buf.getvalue()
