@@ -39,6 +39,14 @@ STEP_TOL_SIGMA = 0.02
 #: step under 1 sigma before: at 3,000 frames a start from fewer rows gave a 1.07 sigma step
 #: with the weights settled to 0.02, and a whole Huber round more.)
 STAGE_WEIGHT_TOL = 0.05
+#: ... and after its first round (LM to convergence from the closed-form start, whose weights
+#: may be far from the fixed point) each of its rounds is this many LM iterations: iteratively
+#: reweighted least squares with one Gauss-Newton step per reweighting, as the stage only
+#: prepares weights (3,000 frames: 8 -> 7 LM iterations, 10,000: 13 -> 10; the final estimates
+#: move by at most 2e-5 sigma on the 9 comparison datasets). One step in the first round too
+#: left a sphere recording with 20 % gross outliers (tests/test_robust.py) unobservable after
+#: the trim.
+STAGE_LM_ITERATIONS = 1
 #: Noise levels to estimate have settled when a variance-component step moves none of them by
 #: more than this share (their own uncertainty, sigma / sqrt(2 r), is a few % at best).
 LEVEL_TOL = 2e-3
@@ -171,7 +179,8 @@ def _calibrate(dataset, robust, progress, initial=None, offset_evidence=True) ->
             # LM asks for the start's cost, then its linearisation: the linearisation first
             # (it holds the cost) spares the residual-only evaluation before it
             batched.linearize(read_values(problem, values))
-            new_values, n_it = _levenberg_marquardt(graph, values)
+            new_values, n_it = _levenberg_marquardt(
+                graph, values, None if last or round_ == 0 else STAGE_LM_ITERATIONS)
             step = _step_in_sigma(problem, values, new_values)
             values = new_values
             iterations += n_it
@@ -375,9 +384,11 @@ def _refuse_unobservable(problem, values, findings=None, information=None,
                          Finding(text))
 
 
-def _levenberg_marquardt(graph, values):
+def _levenberg_marquardt(graph, values, max_iterations: int | None = None):
+    """GTSAM's LM from values, to convergence or for at most ``max_iterations`` iterations
+    (each one accepted step: LM raises its damping until the cost decreases)."""
     params = gtsam.LevenbergMarquardtParams()
-    params.setMaxIterations(LM_MAX_ITERATIONS)
+    params.setMaxIterations(max_iterations or LM_MAX_ITERATIONS)
     params.setRelativeErrorTol(LM_RELATIVE_TOL)
     params.setAbsoluteErrorTol(LM_ABSOLUTE_TOL)
     optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
