@@ -175,29 +175,22 @@ _WHERE: dict = {"dir": None}
 
 
 def main(argv=None) -> int:
-    from .files import interrupt_seen, interrupts_noted
-
     _WRITTEN.clear()
-    with interrupts_noted():
-        try:
-            args = _parser(argv).parse_args(argv)
-            if args.quiet:  # one switch for every command: stdout stays empty (stderr does not)
-                with open(os.devnull, "w") as null, contextlib.redirect_stdout(null):
-                    rc = _main(args)
-            else:
-                rc = _main(args)
-        except KeyboardInterrupt:
+    try:
+        args = _parser(argv).parse_args(argv)
+        if args.quiet:  # one switch for every command: stdout stays empty (stderr does not)
+            with open(os.devnull, "w") as null, contextlib.redirect_stdout(null):
+                return _main(args)
+        return _main(args)
+    except KeyboardInterrupt:
+        return _interrupted(argv)
+    except ImportError as err:
+        # Ctrl-C during an extension's import (pybind11's gtsam) comes out as ImportError
+        # "initialization failed", caused by the KeyboardInterrupt: an interrupt all the same
+        if isinstance(err.__cause__, KeyboardInterrupt) or isinstance(err.__context__,
+                                                                      KeyboardInterrupt):
             return _interrupted(argv)
-        except ImportError as err:
-            # Ctrl-C during an extension's import (pybind11's gtsam) comes out as ImportError
-            # "initialization failed", caused by the KeyboardInterrupt: an interrupt all the same
-            if isinstance(err.__cause__, KeyboardInterrupt) or isinstance(err.__context__,
-                                                                          KeyboardInterrupt):
-                return _interrupted(argv)
-            raise
-        # a Ctrl-C that code in between swallowed (a library's ImportError fallback around an
-        # extension's import): the run is interrupted all the same
-        return _interrupted(argv) if interrupt_seen() else rc
+        raise
 
 
 def _interrupted(argv) -> int:

@@ -104,53 +104,14 @@ def atomic_dir(out):
         shutil.rmtree(old, ignore_errors=True)
 
 
-#: Whether a SIGINT came during the command (interrupts_noted): set by the handler itself, so
-#: that an interrupt which code in between swallowed still counts.
-_INTERRUPT = {"seen": False}
-
-
-@contextmanager
-def interrupts_noted():
-    """A command's run: SIGINT marks it interrupted, then raises KeyboardInterrupt as Python's
-    own handler does. An interrupt that third-party code swallows is still seen: an extension's
-    import can turn it into an ImportError that a library's fallback catches, and the run would
-    go on to write its result with exit 0. No folder is put in place after it
-    (:func:`interrupts_deferred` raises first), and the command ends as interrupted
-    (:func:`interrupt_seen`). Only where Python's default handler is installed (an ignored
-    SIGINT stays ignored), in the main thread."""
-    _INTERRUPT["seen"] = False
-    if (threading.current_thread() is not threading.main_thread()
-            or signal.getsignal(signal.SIGINT) is not signal.default_int_handler):
-        yield
-        return
-
-    def on_sigint(signum, frame):
-        _INTERRUPT["seen"] = True
-        signal.default_int_handler(signum, frame)
-
-    previous = signal.signal(signal.SIGINT, on_sigint)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, previous)
-
-
-def interrupt_seen() -> bool:
-    """Whether a SIGINT came during the command (see :func:`interrupts_noted`)."""
-    return _INTERRUPT["seen"]
-
-
 @contextmanager
 def interrupts_deferred():
     """SIGINT held back while the block runs (the few renames that put a folder in place), then
     raised as KeyboardInterrupt once it is done: an interrupt sees the old folder or the new
-    one. An interrupt that came earlier and was swallowed (:func:`interrupts_noted`) is raised
-    before the block. Only in the main thread (the only one Python delivers signals to)."""
+    one. Only in the main thread (the only one Python delivers signals to)."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    if _INTERRUPT["seen"]:
-        raise KeyboardInterrupt
     caught: list[int] = []
     previous = signal.signal(signal.SIGINT, lambda signum, frame: caught.append(signum))
     try:

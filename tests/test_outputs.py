@@ -106,34 +106,6 @@ def test_sigint_from_the_terminal_prints_one_line_and_exits_130(tmp_path, datase
     assert not out.exists() and leftovers(tmp_path) == []
 
 
-def test_a_real_interrupt_that_other_code_swallows_still_ends_the_run(tmp_path, datasets,
-                                                                    monkeypatch, capsys):
-    """A real SIGINT that code in between catches (a library's ImportError fallback around an
-    extension's import can: seen once in a clean-clone CI, where the run then wrote its result
-    and exited 0) still interrupts: no folder put in place, one line, exit 130. Without
-    Python's default handler (an ignored SIGINT) nothing changes."""
-    previous = signal.signal(signal.SIGINT, signal.default_int_handler)  # as in a new process
-    solve_ = cli._solve
-
-    def swallowing(*a, **k):
-        try:
-            os.kill(os.getpid(), signal.SIGINT)
-            time.sleep(1.0)  # the handler runs at the next bytecode: in this try
-        except KeyboardInterrupt:
-            pass  # swallowed
-        return solve_(*a, **k)
-
-    monkeypatch.setattr(cli, "_solve", swallowing)
-    out = tmp_path / "out"
-    try:
-        rc = cli.main(["calibrate", str(datasets[0]), "--out", str(out)])
-    finally:
-        signal.signal(signal.SIGINT, previous)
-    assert rc == EXIT_INTERRUPTED
-    assert capsys.readouterr().err.strip().splitlines() == [INTERRUPTED_LINE]
-    assert not out.exists() and leftovers(tmp_path) == []
-
-
 def test_an_interrupt_inside_an_extension_import_is_an_interrupt(tmp_path, datasets,
                                                                 monkeypatch, capsys):
     """Ctrl-C while gtsam (pybind11) initialises surfaces as ImportError("initialization
