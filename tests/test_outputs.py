@@ -89,12 +89,16 @@ def test_interrupt_just_after_result_yaml_keeps_the_previous_folder(tmp_path, da
 def test_sigint_from_the_terminal_prints_one_line_and_exits_130(tmp_path, datasets):
     """A real SIGINT (Ctrl-C), whenever it comes before the folder is in place."""
     out = tmp_path / "out"
+    # the child gets SIGINT's default disposition, as from a terminal: a shell without job
+    # control starts a background job (`.ci/run &`) with SIGINT ignored, and a child would
+    # inherit that and finish its run (exit 0: two red clean-clone CI runs here)
     proc = subprocess.Popen([sys.executable, "-m", "factorcal", "calibrate", str(datasets[0]),
                              "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
+                            text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     # at 1.0 s (in an import or the solve: both are interrupts), or as soon as the output's
-    # staging folder and lock appear, whichever comes first: a fast machine finishes this small
-    # job in about a second, and the signal must come before the folder is in place
+    # staging folder and lock appear, whichever comes first: the signal must come before the
+    # folder is in place, and this small job takes little more than its imports
     deadline = time.monotonic() + 1.0
     while time.monotonic() < deadline and not leftovers(tmp_path) and proc.poll() is None:
         time.sleep(0.005)
