@@ -133,8 +133,11 @@ SUBLOOP_KEEP = 3
 #: CLOSED_FORM_SAMPLES, and the fit check judges every candidate on all samples).
 HAND_EYE_SAMPLES = 20
 #: The robot-world closed forms (linear in the samples) see at most this many samples, evenly
-#: spread: a start needs far fewer than a sweep holds, and the fit check judges it on all.
-CLOSED_FORM_SAMPLES = 300
+#: spread: a start needs far fewer than a sweep holds, and the fit check judges it on all
+#: (300 -> 150: the 3,000-frame start 0.31 -> 0.28 s, the same LM iteration counts and
+#: estimates within 1.3e-6 sigma on the 9 comparison datasets; 100 with 12 hand-eye samples
+#: cost two LM iterations more).
+CLOSED_FORM_SAMPLES = 150
 #: The linear BXp start solves on at most this many rows, evenly spread over the sweep (its
 #: least squares cost grows with the rows: 27,000 wire rows at 3,000 frames took 0.25 s); the
 #: 180 deg reading and the fit check are judged on every row.
