@@ -138,6 +138,10 @@ HAND_EYE_SAMPLES = 20
 #: estimates within 1.3e-6 sigma on the 9 comparison datasets; 100 with 12 hand-eye samples
 #: cost two LM iterations more).
 CLOSED_FORM_SAMPLES = 150
+#: The closed forms' candidates for a pose loop are ranked on at most this many of its samples,
+#: evenly spread (each candidate's loop product and log over every sample took 2.2 ms at
+#: 3,000 frames, 25 candidates); the one chosen is judged on all.
+CHOOSE_SAMPLES = 1000
 #: The linear BXp start solves on at most this many rows, evenly spread over the sweep (its
 #: least squares cost grows with the rows: 27,000 wire rows at 3,000 frames took 0.25 s); the
 #: 180 deg reading and the fit check are judged on every row.
@@ -676,17 +680,23 @@ def _solve_loops(problem, init, views, pending, misfits):
 
 
 def _choose(loop: _Loop, cands: list, misfits: list):
-    """The candidate (method, values) with the smallest Cauchy cost on the whole loop; its
-    values if it fits (median z at most FIT_LIMIT), else None and a _Misfit noted."""
+    """The candidate (method, values) with the smallest Cauchy cost on the loop (a pose loop of
+    many samples: on CHOOSE_SAMPLES of them, evenly spread); its values if it fits on the whole
+    loop (median z at most FIT_LIMIT), else None and a _Misfit noted."""
+    items, residual = loop.items, loop.residual
+    if loop.kind == "loop" and loop.n > CHOOSE_SAMPLES:
+        rows = _spread(loop.n, CHOOSE_SAMPLES)
+        items, residual = _subset(items, rows), _pose_loop_residual(len(rows), loop.sigma)[0]
     scored = []
     for method, values in cands:
         if not all(_finite_pose(*v) for v in values.values()):
             continue
-        z = loop.residual(_substitute(loop.items, values))
-        scored.append((_cauchy_cost(z), float(np.median(z)), method, values))
+        z = residual(_substitute(items, values))
+        scored.append((_cauchy_cost(z), method, values))
     if not scored:
         return None
-    cost, med, method, values = min(scored, key=lambda s: s[0])
+    cost, method, values = min(scored, key=lambda s: s[0])
+    med = float(np.median(loop.residual(_substitute(loop.items, values))))
     limit = FIT_LIMIT[loop.kind]
     if med <= limit:
         return values
