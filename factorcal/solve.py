@@ -25,6 +25,13 @@ LM_MAX_ITERATIONS = 100
 #: far less; the relative tolerance only guards enormous costs.
 LM_RELATIVE_TOL = 1e-9
 LM_ABSOLUTE_TOL = 1e-4
+#: LM's damping is lambda I on the information matrix (GTSAM's default, not Marquardt's
+#: diagonal), whose entries reach 1e11 here (242,100 whitened rows per metre): GTSAM's default
+#: bound of 1e5 damps nothing, so from a poor start whose Gauss-Newton step raises the cost LM
+#: gave up at its first iteration and the solve returned the start (10,000 frames with 16
+#: hand-eye samples: 3,560 sigma off, exit 0). The bound is raised until a step small enough
+#: to descend is always found; a start LM can move from never reaches it.
+LM_LAMBDA_UPPER = 1e30
 #: Robust, noise and stream refreshes: at most this many LM runs per kernel; stop when an LM run
 #: after a refresh moved the estimate by less than STEP_TOL_SIGMA (Mahalanobis norm of the step
 #: in the information metric, sqrt(d^T N d): a bound on every component's step in its sigma)
@@ -391,6 +398,7 @@ def _levenberg_marquardt(graph, values, max_iterations: int | None = None):
     params.setMaxIterations(max_iterations or LM_MAX_ITERATIONS)
     params.setRelativeErrorTol(LM_RELATIVE_TOL)
     params.setAbsoluteErrorTol(LM_ABSOLUTE_TOL)
+    params.setlambdaUpperBound(LM_LAMBDA_UPPER)
     optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
     result = optimizer.optimize()
     return result, optimizer.iterations()

@@ -258,3 +258,26 @@ def test_nearest_rotation_is_the_polar_factor_with_det_plus_one():
     reflection = np.diag([1.0, 1.0, -1.0]) @ M[0]
     Rr = nearest_rotation(reflection)
     assert np.linalg.det(Rr) == pytest.approx(1.0) and np.allclose(Rr.T @ Rr, np.eye(3))
+
+
+def test_lm_descends_from_a_start_whose_gauss_newton_step_raises_the_cost(tmp_path):
+    """From a start 40 deg and 5 cm off in T_probe_marker_image (robotic_us, 300 frames with
+    its flange camera) the Gauss-Newton step raises the cost. GTSAM's default damping bound
+    (1e5 on lambda I, against information entries near 1e11) then gave up at the second
+    iteration and the solve returned a point 16 mm from its solution, with exit 0. Raised
+    (solve.LM_LAMBDA_UPPER), LM shrinks the step until it descends and reaches the solution
+    found from the closed-form start."""
+    from factorcal.lie import se3_exp
+
+    d = simulate("robotic_us", tmp_path / "rig", seed=0, n=300, camera=True)
+    ds = load_dataset(d)
+    sol = calibrate(ds)
+    start = dict(sol.values)
+    R, t = start["T_probe_marker_image"]
+    start["T_probe_marker_image"] = compose(
+        R, t, *se3_exp(np.array([0.017, 0.6936, 0.0653, -0.0366, -0.0218, -0.063])))
+    again = calibrate(ds, initial=start)
+    for name, value in sol.values.items():
+        if isinstance(value, tuple) and np.shape(value[0]) == (3, 3):
+            assert np.max(np.abs(again.values[name][1] - value[1])) < 1e-7, name
+            assert np.max(np.abs(again.values[name][0] - value[0])) < 1e-7, name
