@@ -261,7 +261,7 @@ def test_nearest_rotation_is_the_polar_factor_with_det_plus_one():
 
 
 def test_lm_descends_from_a_start_whose_gauss_newton_step_raises_the_cost(tmp_path):
-    """From a start 40 deg and 5 cm off in T_probe_marker_image (robotic_us, 300 frames with
+    """From a start about 40 deg and 8 cm off in T_probe_marker_image (robotic_us, 300 frames with
     its flange camera) the Gauss-Newton step raises the cost. GTSAM's default damping bound
     (1e5 on lambda I, against information entries near 1e11) then gave up at the second
     iteration and the solve returned a point 16 mm from its solution, with exit 0. Raised
