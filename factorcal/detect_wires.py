@@ -1010,12 +1010,11 @@ def tracking_choice(labellings: list, dets: list[FrameDetection], R_target_x: np
     if len(lines) < 3:
         return None, None
     scores, rows_of_x = {}, {}
-    stacked = np.array([d.lines for d in lines])  # (F, n, 3, 2), as arranged() takes one
+    # every frame's lines as one per-echo array (n, 3, F, 2): arranged() labels all at once
+    stacked = np.stack([d.lines for d in lines], axis=2)
     PR = np.einsum("jkl,flm->fjkm", geometry.P, R_target_x)  # (F, J, 3, 3): every labelling's
     for lab in labellings:
-        pattern_order, wire_order = lab  # arranged(), on all frames at once
-        Q = stacked if pattern_order == "top_to_bottom" else stacked[:, ::-1]
-        Q = (Q if wire_order == "left_to_right" else Q[:, :, ::-1]).reshape(len(lines), -1, 2)
+        Q = np.swapaxes(arranged(stacked, lab), 0, 1)  # (F, J, 2)
         m = Q.reshape(-1, 2).mean(axis=0)
         s = float(Q.reshape(-1, 2).std()) or 1.0
         w = np.concatenate([(Q - m) / s, np.ones(Q.shape[:2] + (1,))], axis=2)  # (F, J, 3)
