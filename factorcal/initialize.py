@@ -71,6 +71,7 @@ from scipy.spatial.transform import Rotation
 from .engine import Group, Problem
 from .errors import Finding, InputError
 from .lie import compose, inverse, nearest_rotation, se3_log
+from .parallel import map_ordered
 
 #: A loop's middle segment counts as constant (useless for AX = ZB) below this rotation spread.
 CONSTANT_SEGMENT_RAD = 1e-6
@@ -734,7 +735,9 @@ def _two_unknown_candidates(items, n):
     - hand-eye (AX = XB), OpenCV's Tsai, Park, Horaud, Andreff and Daniilidis:
       ``M_i^-1 P1 K_i = P2^-1`` is constant ("gripper2base" M_i^-1, "cam2gripper" P1,
       "target2cam" K_i), then ``P2`` the mean of ``K_i^-1 P1^-1 M_i``."""
-    out = []
+    # OpenCV's closed forms release the GIL: every call of both orientations is listed first
+    # and run side by side (factorcal.parallel), the candidates then made in the listed order
+    calls, finish = [], []
     idx = [j for j, it in enumerate(items) if it[0] == "var"]
     for start in idx:  # rotate the cycle so that one unknown comes first
         rot = _merge(items[start:] + items[:start])
@@ -753,36 +756,48 @@ def _two_unknown_candidates(items, n):
         # 65 ms a call): at most CLOSED_FORM_SAMPLES of them, evenly spread; the fit check
         # scores every candidate on all samples
         w = _spread(n, CLOSED_FORM_SAMPLES)
+        rw_args = (list(RK[w]), list(tK[w].reshape(-1, 3, 1)), list(RM[w]),
+                   list(tM[w].reshape(-1, 3, 1)))
         for name, method in ROBOT_WORLD_METHODS.items():
-            try:
-                R_y, t_y, R_zx, t_zx = cv2.calibrateRobotWorldHandEye(
-                    list(RK[w]), list(tK[w].reshape(-1, 3, 1)), list(RM[w]),
-                    list(tM[w].reshape(-1, 3, 1)), method=method)
-            except cv2.error:
-                continue
-            R_zx, R_y = _rotation(R_zx), _rotation(R_y)
-            if R_zx is None or R_y is None:
-                continue
-            P1 = inverse(R_zx, np.asarray(t_zx, float).reshape(3))
-            out.append((f"{name}, {order}", {x_item[1]: _value(x_item, *P1),
-                                             y_item[1]: _value(y_item, R_y, t_y)}))
+            calls.append(lambda a=rw_args, m=method: cv2.calibrateRobotWorldHandEye(*a, method=m))
+            finish.append(("robot-world", f"{name}, {order}", x_item, y_item, None))
         RG, tG = inverse(RM, tM)
         # OpenCV's hand-eye methods take every pair of samples: at most HAND_EYE_SAMPLES
         # of them, evenly spread
         s = _spread(n, HAND_EYE_SAMPLES)
+        he_args = (list(RG[s]), list(tG[s].reshape(-1, 3, 1)), list(RK[s]),
+                   list(tK[s].reshape(-1, 3, 1)))
         for name, method in HAND_EYE_METHODS.items():
-            try:
-                R_x, t_x = cv2.calibrateHandEye(
-                    list(RG[s]), list(tG[s].reshape(-1, 3, 1)), list(RK[s]),
-                    list(tK[s].reshape(-1, 3, 1)), method=method)
-            except cv2.error:
+            calls.append(lambda a=he_args, m=method: cv2.calibrateHandEye(*a, method=m))
+            finish.append(("hand-eye", f"{name}, {order}", x_item, y_item, (RK, tK, RM, tM)))
+
+    def call(fn):
+        try:
+            return fn()
+        except cv2.error:
+            return None
+
+    out = []
+    for res, (kind, label, x_item, y_item, seg) in zip(map_ordered(call, calls), finish):
+        if res is None:
+            continue
+        if kind == "robot-world":
+            R_y, t_y, R_zx, t_zx = res
+            R_zx, R_y = _rotation(R_zx), _rotation(R_y)
+            if R_zx is None or R_y is None:
                 continue
-            R_x, t_x = _rotation(R_x), np.asarray(t_x, float).reshape(3)
-            if R_x is None or not _finite_pose(R_x, t_x):
-                continue
-            R2, t2 = compose(*inverse(RK, tK), *compose(*inverse(R_x, t_x), RM, tM))
-            out.append((f"{name}, {order}", {x_item[1]: _value(x_item, R_x, t_x),
-                                             y_item[1]: _value(y_item, *_mean_pose(R2, t2))}))
+            P1 = inverse(R_zx, np.asarray(t_zx, float).reshape(3))
+            out.append((label, {x_item[1]: _value(x_item, *P1),
+                                y_item[1]: _value(y_item, R_y, t_y)}))
+            continue
+        R_x, t_x = res
+        R_x, t_x = _rotation(R_x), np.asarray(t_x, float).reshape(3)
+        if R_x is None or not _finite_pose(R_x, t_x):
+            continue
+        RK, tK, RM, tM = seg
+        R2, t2 = compose(*inverse(RK, tK), *compose(*inverse(R_x, t_x), RM, tM))
+        out.append((label, {x_item[1]: _value(x_item, R_x, t_x),
+                            y_item[1]: _value(y_item, *_mean_pose(R2, t2))}))
     return out
 
 

@@ -38,6 +38,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .parallel import map_ordered
+
 POSE_DOF = 6
 #: A row of weight 0 (rejected) is whitened as if its variance were 1/MIN_WEIGHT times larger.
 MIN_WEIGHT = 1e-12
@@ -216,8 +218,9 @@ class NoiseModel:
 
     def inverse_factors(self, Jd) -> dict:
         """{block size: L^-1 (nb, d, d)} with L L^T = Sigma_b (see block_factors)."""
-        return {d: np.concatenate([lower_inverse(self._block_factor(Jd, idx[c]))
-                                   for c in _chunks(len(idx))])
+        return {d: np.concatenate(map_ordered(
+                    lambda c, idx=idx: lower_inverse(self._block_factor(Jd, idx[c])),
+                    _chunks(len(idx))))
                 for d, idx in self.blocks.items()}
 
     def block_factors(self, Jd):
@@ -281,15 +284,20 @@ class NoiseModel:
         cost = 0.0
         for d, idx_all in self.blocks.items():
             cols = self.support(d)
-            for c in _chunks(len(idx_all)):
+
+            def chunk(c, d=d, idx_all=idx_all, cols=cols):
                 Linv, idx = self.frozen[d][c], idx_all[c]
                 rw = np.einsum("bij,bj->bi", Linv, r[idx]).reshape(-1)
-                cost += float(rw @ rw)
                 if not len(cols):
-                    continue
+                    return float(rw @ rw), None, None
                 Jw = (Linv @ _rows(J, idx, cols)).reshape(-1, len(cols))
-                N[np.ix_(cols, cols)] += Jw.T @ Jw
-                g[cols] += Jw.T @ rw
+                return float(rw @ rw), Jw.T @ Jw, Jw.T @ rw
+
+            for cost_c, N_c, g_c in map_ordered(chunk, _chunks(len(idx_all))):
+                cost += cost_c
+                if N_c is not None:
+                    N[np.ix_(cols, cols)] += N_c
+                    g[cols] += g_c
         return N, g, cost
 
     # --- variance components ---------------------------------------------------------------------
