@@ -1021,11 +1021,11 @@ def tracking_choice(labellings: list, dets: list[FrameDetection], R_target_x: np
         A = np.einsum("fjkm,fja->fjkam", PR, w).reshape(-1, 3, 9)
         b = np.einsum("jkl,fjl->fjk", geometry.P,
                       geometry.a[None] - p_target_x[:, None, :]).reshape(-1, 3)
-        z, *_ = np.linalg.lstsq(A.reshape(-1, 9), b.reshape(-1), rcond=None)
+        z = _tall_lstsq(A.reshape(-1, 9), b.reshape(-1))
         for _ in range(2):  # least squares on the rows within 3 median distances
             e = np.linalg.norm(np.einsum("rkn,n->rk", A, z) - b, axis=1)
             inl = e <= 3.0 * np.median(e) + 1e-15
-            z, *_ = np.linalg.lstsq(A[inl].reshape(-1, 9), b[inl].reshape(-1), rcond=None)
+            z = _tall_lstsq(A[inl].reshape(-1, 9), b[inl].reshape(-1))
         e = np.linalg.norm(np.einsum("rkn,n->rk", A, z) - b, axis=1)
         spacing = np.sqrt(np.linalg.norm(z[0:3]) * np.linalg.norm(z[3:6])) / s
         scores[lab] = (float(np.percentile(e, TRACKING_PERCENTILE) / spacing) if spacing > 0
@@ -1038,6 +1038,22 @@ def tracking_choice(labellings: list, dets: list[FrameDetection], R_target_x: np
     if len(alike) > 1:
         alike = [lab for lab in alike if rows_of_x[lab] < 0.0]
     return (alike[0] if len(alike) == 1 else None), scores
+
+
+#: Above this condition number of A^T A, _tall_lstsq leaves the normal equations to SVD least
+#: squares (they would lose more than about 6 of the 16 digits).
+TALL_LSTSQ_MAX_COND = 1e10
+
+
+def _tall_lstsq(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """argmin |A z - b| for a tall A (rows >> columns) by the normal equations: 1.0 ms against
+    SVD least squares' 6.9 ms on the 81,000 x 9 BXp system of 3,000 frames (one thread). Where
+    A^T A is ill-conditioned (TALL_LSTSQ_MAX_COND) or singular, np.linalg.lstsq's minimum-norm
+    solution instead."""
+    N = A.T @ A
+    if np.isfinite(N).all() and np.linalg.cond(N) < TALL_LSTSQ_MAX_COND:
+        return np.linalg.solve(N, A.T @ b)
+    return np.linalg.lstsq(A, b, rcond=None)[0]
 
 
 def _orders_default(params: dict | None, wires) -> dict:

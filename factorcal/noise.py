@@ -335,34 +335,52 @@ class NoiseModel:
         # (J is zero elsewhere in those rows: support())
         for d, idx_all in self.blocks.items():
             cols = self.support(d)
-            for c in _chunks(len(idx_all)):
+
+            def chunk(c, d=d, idx_all=idx_all, cols=cols):
+                """This chunk's rows of e and diag(Sigma^-1) (written in place: its own rows)
+                and its terms of the sums, added by the caller in chunk order."""
                 Linv, idx = inv[d][c], idx_all[c]
                 rw = np.einsum("bij,bj->bi", Linv, r[idx])
                 e[idx] = np.einsum("bji,bj->bi", Linv, rw)
                 sinv_diag[idx] = np.einsum("bji,bji->bi", Linv, Linv)
+                out = {}
                 if n_cols:
                     Jdb = Jd[idx]
-                    g_sq += np.sum(np.einsum("bkj,bk->bj", Jdb, e[idx]) ** 2, axis=0)
-                    u_sq += np.sum((Linv @ Jdb) ** 2, axis=(0, 1))
+                    out["g_sq"] = np.sum(np.einsum("bkj,bk->bj", Jdb, e[idx]) ** 2, axis=0)
+                    out["u_sq"] = np.sum((Linv @ Jdb) ** 2, axis=(0, 1))
                 if not len(cols):
-                    continue
+                    return out
                 Jw = Linv @ _rows(J, idx, cols)
                 Gb = np.swapaxes(Linv, 1, 2) @ Jw
                 Jw = Jw.reshape(-1, len(cols))
-                N[np.ix_(cols, cols)] += Jw.T @ Jw
+                out["N"] = Jw.T @ Jw
                 rows, Gf = idx.reshape(-1), Gb.reshape(-1, len(cols))
                 ks = comp_of_row[rows]
+                out["G"] = []
                 for k in np.unique(ks[ks >= 0]):
                     sel = ks == k
                     Gs, c_i = Gf[sel], var[rows[sel]]
-                    GcG[k][np.ix_(cols, cols)] += (Gs * c_i[:, None]).T @ Gs
-                    GwcG[k][np.ix_(cols, cols)] += (
-                        Gs * (c_i * self.weights[rows[sel]])[:, None]).T @ Gs
+                    out["G"].append((k, (Gs * c_i[:, None]).T @ Gs,
+                                     (Gs * (c_i * self.weights[rows[sel]])[:, None]).T @ Gs))
                 if n_cols:
                     # X_b = G_b^T J_d,b per column c, as one batched product over the columns
                     Xt = np.ascontiguousarray(np.transpose(
                         np.swapaxes(Gb, 1, 2) @ Jdb, (2, 0, 1)))  # (n_cols, nb, |cols|)
-                    XtX[:, cols[:, None], cols] += np.swapaxes(Xt, 1, 2) @ Xt
+                    out["XtX"] = np.swapaxes(Xt, 1, 2) @ Xt
+                return out
+
+            for part in map_ordered(chunk, _chunks(len(idx_all))):
+                if "g_sq" in part:
+                    g_sq += part["g_sq"]
+                    u_sq += part["u_sq"]
+                if "N" not in part:
+                    continue
+                N[np.ix_(cols, cols)] += part["N"]
+                for k, gcg, gwcg in part["G"]:
+                    GcG[k][np.ix_(cols, cols)] += gcg
+                    GwcG[k][np.ix_(cols, cols)] += gwcg
+                if "XtX" in part:
+                    XtX[:, cols[:, None], cols] += part["XtX"]
         N = 0.5 * (N + N.T)
         Ninv = np.linalg.pinv(N)
         # the redundancy of what no component holds (full-covariance streams): the total

@@ -385,3 +385,24 @@ def test_no_wires_found_is_refused_and_nothing_written(tmp_path, recordings):
     assert "too few echoes 190" in str(err.value)
     assert not (out / "us_wires.csv").exists()
     assert yaml.safe_load((out / "dataset.yaml").read_text())["observations"] == []
+
+
+def test_tall_least_squares_equal_svd_least_squares_and_fall_back_where_rank_deficient():
+    """_tall_lstsq (the normal equations of tracking_choice's BXp systems, whose columns are
+    normalised) against np.linalg.lstsq: to 1e-13 relative with columns of one scale; to
+    cond(A^T A) x 1e-16 relative with columns 1e4 apart in scale (the digits the normal
+    equations lose); the minimum-norm solution where a column repeats (A^T A singular) or is
+    far too small."""
+    from factorcal.detect_wires import _tall_lstsq
+
+    rng = np.random.default_rng(7)
+    for scale in (np.ones(9), np.logspace(-2, 2, 9)):
+        A = rng.normal(size=(20000, 9)) * scale
+        b = A @ rng.normal(size=9) + rng.normal(scale=0.1, size=20000)
+        ref = np.linalg.lstsq(A, b, rcond=None)[0]
+        tol = max(1e-13, np.linalg.cond(A.T @ A) * 1e-16)
+        assert np.all(np.abs(_tall_lstsq(A, b) - ref) <= tol * np.abs(ref))
+    for col in (A[:, 0], A[:, 0] * 1e-9):
+        D = np.column_stack([A, col])
+        ref = np.linalg.lstsq(D, b, rcond=None)[0]
+        assert np.allclose(_tall_lstsq(D, b), ref, rtol=1e-9, atol=1e-9 * np.abs(ref).max())
