@@ -351,7 +351,7 @@ def _calibrate(dataset: Path, out: Path, quiet: bool, robust: str = "trim",
         parse_target(target)
     with _output(OutputFolder(out)) as folder:  # checked and locked before any work
         staged = str(folder.path)
-        ds = with_observations(dataset, folder.path, quiet=quiet,
+        ds = with_observations(dataset, folder.path, quiet=quiet, loaded=True,
                                log=lambda line: print(line.replace(staged, folder.shown)))
         solution = _solve(ds, robust, quiet)
         if target is not None:  # issue 14: stop when certain

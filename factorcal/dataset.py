@@ -1238,6 +1238,10 @@ _IMAGES_WHAT = ("a folder of PNG images named by timestamp (e.g. 12.345.png) or 
                 "metafile (.mha), as a path relative to the dataset directory")
 
 
+#: The image folders whose PNG signatures were checked (path, mtime, names): the last few.
+_CHECKED_IMAGE_FOLDERS: list = []
+
+
 def _images(ctx: _Ctx, root: Path, v) -> Path:
     """``images:``: a folder holding PNGs whose names are timestamps in seconds, or a PLUS
     sequence metafile (``.mha``, a MetaImage header first). Only checked to exist and look
@@ -1256,6 +1260,11 @@ def _images(ctx: _Ctx, root: Path, v) -> Path:
                           if os.path.splitext(e.name)[1].lower() == ".png" and e.is_file())
         if not pngs:
             raise ctx.err("images", _IMAGES_WHAT, _Shown(f"{rel!r}, a folder without PNG files"))
+        # a folder whose listing this process has already checked is not read again (the
+        # detection loads its dataset twice: 3,000 signatures cost 80 ms a load)
+        seen = (str(p.resolve()), os.stat(p).st_mtime_ns, tuple(pngs))
+        if seen in _CHECKED_IMAGE_FOLDERS:
+            return p
         for name in pngs:
             try:
                 ok = math.isfinite(float(os.path.splitext(name)[0]))
@@ -1270,6 +1279,8 @@ def _images(ctx: _Ctx, root: Path, v) -> Path:
                 raise InputError(f"{rel}/{name}", "images",
                                  "a PNG image (file signature 89 50 4E 47 0D 0A 1A 0A)",
                                  _Shown("a file that is not a PNG image"))
+        _CHECKED_IMAGE_FOLDERS.append(seen)
+        del _CHECKED_IMAGE_FOLDERS[:-4]
         return p
     if not p.name.lower().endswith(".mha"):
         raise ctx.err("images", _IMAGES_WHAT, _Shown(f"{rel!r}, neither a folder nor a .mha file"))

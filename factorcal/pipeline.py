@@ -203,10 +203,13 @@ def detect_wires_observation(job: DetectionJob) -> dict:
                                                    geometry),
                       frames, "detect wires", "frame", job.progress)
 
-    def load():  # the working copy with provisional labels: the tracking's poses
-        rows = [[t, f"{u:.3f}", f"{v:.3f}", j] for (t, _), d in zip(frames, dets)
-                if d.lines is not None
-                for j, (u, v) in enumerate(arranged(d.lines, LABELLINGS[0]))]
+    def load():  # the tracking's poses and the target's wires: only those are read from it
+        # the observation must exist to load, so a placeholder of the first frame with lines
+        # stands in for it (27,000 rows written and parsed for nothing cost 0.2 s at 3,000)
+        first = next(((t, d) for (t, _), d in zip(frames, dets) if d.lines is not None), None)
+        rows = [] if first is None else [
+            [first[0], f"{u:.3f}", f"{v:.3f}", j]
+            for j, (u, v) in enumerate(arranged(first[1].lines, LABELLINGS[0]))]
         write_atomic(job.out_file, _csv_text(["t", "u", "v", "wire"], rows))
         return load_dataset(job.dataset)
 
@@ -309,15 +312,17 @@ def needs_detection(dataset) -> bool:
     return bool(isinstance(obs, list) and pending_observations(dataset, doc))
 
 
-def with_observations(dataset, out, *, quiet: bool = False, log=print) -> Path:
+def with_observations(dataset, out, *, quiet: bool = False, log=print, loaded: bool = False):
     """The dataset to solve: ``dataset`` itself when nothing needs detecting, else a working
     copy ``out/dataset`` with the detected CSVs (written all-or-nothing; the input dataset is
-    left as it is). ``log`` gets one line per detected observation unless ``quiet``."""
-    from .dataset import dataset_dir
+    left as it is). ``log`` gets one line per detected observation unless ``quiet``. Returns
+    its folder, or with ``loaded`` the dataset loaded (the working copy's check load itself,
+    not a second one)."""
+    from .dataset import dataset_dir, load_dataset
 
     dataset = dataset_dir(dataset)  # the folder, or its dataset.yaml; any other file refused
     if not needs_detection(dataset):
-        return dataset
+        return load_dataset(dataset) if loaded else dataset
     doc = yaml.safe_load((dataset / "dataset.yaml").read_text(encoding="utf-8-sig"))
     if not doc.get("observations"):
         doc["observations"] = [default_observation(doc)]
@@ -331,7 +336,8 @@ def with_observations(dataset, out, *, quiet: bool = False, log=print) -> Path:
                          Finding("it would overwrite the dataset's own copy"))
     made_out = not Path(out).exists()  # a failed detection leaves no empty --out behind
     try:
-        return _detect_into(dataset, doc, pending, images_src, work, quiet, log)
+        ds = _detect_into(dataset, doc, pending, images_src, work, quiet, log)
+        return ds if loaded else ds.path
     except BaseException:
         if made_out and Path(out).is_dir() and not any(Path(out).iterdir()):
             Path(out).rmdir()
@@ -339,8 +345,8 @@ def with_observations(dataset, out, *, quiet: bool = False, log=print) -> Path:
 
 
 def _detect_into(dataset: Path, doc: dict, pending: list, images_src: Path, work: Path,
-                 quiet: bool, log) -> Path:
-    """:func:`with_observations`' working copy, written all-or-nothing."""
+                 quiet: bool, log):
+    """:func:`with_observations`' working copy, written all-or-nothing; returns it loaded."""
     from .dataset import load_dataset
     from .files import copy_except
 
@@ -363,7 +369,10 @@ def _detect_into(dataset: Path, doc: dict, pending: list, images_src: Path, work
             summaries[i] = DETECTORS[job.target["kind"]](job)
         # detectors may rewrite dataset.yaml (the PLUS one does): the entries as declared
         write_atomic(tmp / "dataset.yaml", yaml.safe_dump(work_doc, sort_keys=False, width=100))
-        load_dataset(tmp)  # a bad detection (no rows, ...) fails here, before anything moves
+        ds = load_dataset(tmp)  # a bad detection (no rows, ...) fails here, before anything moves
+    # the copy now lives at work: its paths follow (the images' path is relative to the copy,
+    # at the same depth as tmp)
+    ds.path, ds.images = work, work / work_doc["images"]
     if not quiet:
         for i, s in summaries.items():
             e = doc["observations"][i]
@@ -371,7 +380,7 @@ def _detect_into(dataset: Path, doc: dict, pending: list, images_src: Path, work
                       if s.get("labelling") else "")
             log(f"detected {e['sensor']}/{e['target']}: {s['found']} of {s['frames']} images, "
                 f"{s['rows']} rows{labels} -> {work / e['file']}")
-    return work
+    return ds
 
 
 def _check_detectable(doc: dict, i: int) -> None:

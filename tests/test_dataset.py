@@ -311,6 +311,19 @@ def test_images_key_names_a_png_folder_or_a_metafile(tmp_path):
     assert load_dataset(write(tmp_path / "plain", *dataset_files())).images is None
 
 
+def test_a_frame_added_after_a_load_is_checked_at_the_next(tmp_path):
+    """A folder already checked in this process is not read again, but only while its listing
+    is the same: a frame added since, that is no PNG, is refused by the next load."""
+    root = _image_cell(tmp_path / "png", "frames")
+    (root / "frames").mkdir()
+    (root / "frames" / "0.png").write_bytes(b"\x89PNG\r\n\x1a\n")
+    load_dataset(root)
+    load_dataset(root)  # the same listing: nothing to read
+    (root / "frames" / "1.5.png").write_bytes(b"GIF89a")
+    with pytest.raises(InputError, match="not a PNG image"):
+        load_dataset(root)
+
+
 @pytest.mark.parametrize("images, make, got", [
     ("frames", None, "does not exist"),
     ("/abs/rec.mha", None, "absolute path"),

@@ -179,6 +179,14 @@ def test_a_detector_plugs_into_the_dispatch(tmp_path, monkeypatch):
     assert _snapshot(ds) == before
     assert seen == [("us_points.csv", "point", "frames", 50)]
     assert work == tmp_path / "out" / "dataset"
+    # loaded=True: the working copy's check load, its paths moved with the copy (a new copy,
+    # the old one replaced whole, so its listing is the new one's)
+    loaded = pipeline.with_observations(ds, tmp_path / "out", quiet=True, loaded=True)
+    fresh = load_dataset(work)
+    assert (loaded.path, loaded.images) == (fresh.path, fresh.images) and loaded.path == work
+    assert loaded.images.resolve() == (ds / "frames").resolve()
+    assert [o.t.tolist() for o in loaded.observations] == [o.t.tolist() for o in
+                                                             fresh.observations]
     # the solve on the working copy is the solve on the complete dataset
     full = tmp_path / "full"
     shutil.copytree(ds, full)
