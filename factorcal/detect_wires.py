@@ -988,7 +988,8 @@ TRACKING_PERCENTILE = 90.0
 
 
 def tracking_choice(labellings: list, dets: list[FrameDetection], R_target_x: np.ndarray,
-                    p_target_x: np.ndarray, wires, margin: float = 3.0):
+                    p_target_x: np.ndarray, wires, margin: float = 3.0,
+                    fitted: dict | None = None):
     """(The labelling that the tracked motion agrees with, or None when it cannot tell; the
     score of each labelling, px).
 
@@ -1004,23 +1005,26 @@ def tracking_choice(labellings: list, dets: list[FrameDetection], R_target_x: np
     motion commutes with that symmetry (a sweep along the wires does with a phantom whose N
     layers mirror each other in depth). Among labellings that fit alike (within ``margin``),
     the one that puts x, the probe body, above the image's first row (v < 0: rows run from the
-    transducer into the medium, DESIGN §2) wins; None when that does not single one out."""
+    transducer into the medium, DESIGN §2) wins; None when that does not single one out.
+    ``fitted``: a dict kept by the caller across calls on the same frames and poses, holding
+    each labelling's (score, row of x) once fitted (label_sequence asks twice)."""
     geometry = wires if isinstance(wires, WireGeometry) else wire_geometry(wires)
     lines = [d for d in dets if d.lines is not None]
     if len(lines) < 3:
         return None, None
-    scores, rows_of_x = {}, {}
+    fitted = {} if fitted is None else fitted
+    todo = [lab for lab in labellings if lab not in fitted]
     # every frame's lines as one per-echo array (n, 3, F, 2): arranged() labels all at once
-    stacked = np.stack([d.lines for d in lines], axis=2)
-    PR = np.einsum("jkl,flm->fjkm", geometry.P, R_target_x)  # (F, J, 3, 3): every labelling's
-    for lab in labellings:
+    stacked = np.stack([d.lines for d in lines], axis=2) if todo else None
+    PR = np.einsum("jkl,flm->fjkm", geometry.P, R_target_x) if todo else None  # (F, J, 3, 3)
+    b = np.einsum("jkl,fjl->fjk", geometry.P,
+                  geometry.a[None] - p_target_x[:, None, :]).reshape(-1, 3) if todo else None
+    for lab in todo:
         Q = np.swapaxes(arranged(stacked, lab), 0, 1)  # (F, J, 2)
         m = Q.reshape(-1, 2).mean(axis=0)
         s = float(Q.reshape(-1, 2).std()) or 1.0
         w = np.concatenate([(Q - m) / s, np.ones(Q.shape[:2] + (1,))], axis=2)  # (F, J, 3)
         A = np.einsum("fjkm,fja->fjkam", PR, w).reshape(-1, 3, 9)
-        b = np.einsum("jkl,fjl->fjk", geometry.P,
-                      geometry.a[None] - p_target_x[:, None, :]).reshape(-1, 3)
         z = _tall_lstsq(A.reshape(-1, 9), b.reshape(-1))
         for _ in range(2):  # least squares on the rows within 3 median distances
             e = np.linalg.norm(np.einsum("rkn,n->rk", A, z) - b, axis=1)
@@ -1028,11 +1032,13 @@ def tracking_choice(labellings: list, dets: list[FrameDetection], R_target_x: np
             z = _tall_lstsq(A[inl].reshape(-1, 9), b[inl].reshape(-1))
         e = np.linalg.norm(np.einsum("rkn,n->rk", A, z) - b, axis=1)
         spacing = np.sqrt(np.linalg.norm(z[0:3]) * np.linalg.norm(z[3:6])) / s
-        scores[lab] = (float(np.percentile(e, TRACKING_PERCENTILE) / spacing) if spacing > 0
-                       else float("inf"))
+        score = (float(np.percentile(e, TRACKING_PERCENTILE) / spacing) if spacing > 0
+                 else float("inf"))
         # x's origin projected into the image plane: the (u, v) nearest to it
         uv, *_ = np.linalg.lstsq(np.column_stack([z[0:3], z[3:6]]), -z[6:9], rcond=None)
-        rows_of_x[lab] = float(uv[1] * s + m[1])
+        fitted[lab] = (score, float(uv[1] * s + m[1]))
+    scores = {lab: fitted[lab][0] for lab in labellings}
+    rows_of_x = {lab: fitted[lab][1] for lab in labellings}
     ranked = sorted(scores, key=scores.get)
     alike = [lab for lab in ranked if scores[lab] < margin * scores[ranked[0]]]
     if len(alike) > 1:
@@ -1103,7 +1109,8 @@ def tracking_chooser(load, sensor: str, target: str, times, margin: float = 3.0)
     """A ``choose_by_tracking`` for :func:`label_sequence` over frames at ``times``: loads the
     dataset (``load()``) only when asked, and returns :func:`tracking_choice`'s answer on the
     frames' poses ((None, None) where the dataset's chain does not have the form it needs).
-    The dataset is loaded once for the frames with lines (label_sequence may ask twice)."""
+    The dataset is loaded, and each labelling fitted, once for the frames with lines
+    (label_sequence may ask twice)."""
     loaded: dict = {}
 
     def choose(labellings, dets):
@@ -1112,13 +1119,14 @@ def tracking_chooser(load, sensor: str, target: str, times, margin: float = 3.0)
             try:
                 ds = load()
                 loaded[with_lines] = (ds, *target_poses(
-                    ds, sensor, target, [t for t, ok in zip(times, with_lines) if ok]))
+                    ds, sensor, target, [t for t, ok in zip(times, with_lines) if ok]), {})
             except (InputError, ValueError):
                 loaded[with_lines] = None
         if loaded[with_lines] is None:
             return None, None
-        ds, R, p = loaded[with_lines]
-        return tracking_choice(labellings, dets, R, p, ds.targets[target].wires, margin=margin)
+        ds, R, p, fitted = loaded[with_lines]
+        return tracking_choice(labellings, dets, R, p, ds.targets[target].wires, margin=margin,
+                               fitted=fitted)
 
     return choose
 
