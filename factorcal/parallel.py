@@ -89,3 +89,73 @@ def map_ordered(fn, items) -> list:
     if failed:
         raise min(failed, key=lambda kv: kv[0])[1]
     return out
+
+
+def _forget_pool_in_child() -> None:
+    """A forked child has none of its parent's threads: its pool starts afresh if it asks."""
+    global _POOL, _POOL_SIZE
+    _POOL, _POOL_SIZE = None, 0
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_forget_pool_in_child)
+
+
+def map_forked(fn, items) -> list:
+    """``[fn(x) for x in items]`` shared with a forked child process (Linux, two or more
+    :func:`workers`): for work that holds the GIL, e.g. matplotlib's drawing, where threads
+    cannot run side by side. The two processes take the items one at a time from a pipe of
+    their indices; the child sends its results back pickled (they must pickle) when it has
+    no more to take. Whatever the child does not deliver (it failed, or was stopped) is done
+    here afterwards, so an error is raised by this process as the loop would raise it. The
+    child writes nothing else (it leaves by ``os._exit``: no exit handlers, no buffers
+    flushed)."""
+    import pickle
+    import struct
+    import sys
+
+    items = list(items)
+    if (len(items) < 2 or workers() < 2 or not sys.platform.startswith("linux")
+            or getattr(_LOCAL, "inside", False) or len(items) > 16384):
+        return [fn(x) for x in items]
+    queue_r, queue_w = os.pipe()
+    with os.fdopen(queue_w, "wb") as fh:  # every index before the fork: reads then see EOF
+        fh.write(b"".join(struct.pack("<H", k) for k in range(len(items))))
+    result_r, result_w = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # the child: take, compute, send everything at the end
+        code = 1
+        try:
+            os.close(result_r)
+            done = []
+            while len(got := os.read(queue_r, 2)) == 2:
+                k = struct.unpack("<H", got)[0]
+                done.append((k, fn(items[k])))
+            with os.fdopen(result_w, "wb") as fh:
+                fh.write(pickle.dumps(done, protocol=pickle.HIGHEST_PROTOCOL))
+            code = 0
+        except BaseException:  # noqa: BLE001 - the parent does these items again
+            pass
+        finally:
+            os._exit(code)
+    os.close(result_w)
+    out: dict = {}
+    waited = False
+    with os.fdopen(queue_r, "rb", buffering=0) as queue, os.fdopen(result_r, "rb") as results:
+        try:
+            while len(got := queue.read(2)) == 2:
+                k = struct.unpack("<H", got)[0]
+                out[k] = fn(items[k])
+            data = results.read()
+            _, status = os.waitpid(pid, 0)
+            waited = True
+            if status == 0 and data:
+                out.update(pickle.loads(data))
+        finally:
+            if not waited:  # an error or an interrupt here: the child's work is not wanted
+                try:
+                    os.kill(pid, 9)
+                    os.waitpid(pid, 0)
+                except OSError:
+                    pass
+    return [out[k] if k in out else fn(items[k]) for k in range(len(items))]

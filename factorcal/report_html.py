@@ -9,16 +9,19 @@ external resources -- and ``report.md`` with the same numbers, whose figures are
 from __future__ import annotations
 
 import base64
+import functools
 import html
 import io
 import math
 import re
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import yaml
 
 from .files import write_atomic
+from .parallel import map_forked
 
 #: 95 % two-sided bound of a normal variable, in sigmas.
 Z95 = 1.96
@@ -477,6 +480,16 @@ max-height:140px;overflow:auto}
 """
 
 
+@dataclass
+class _FigureSlot:
+    """Where figure ``index`` goes in the report's HTML lines, until it is drawn."""
+    index: int
+
+
+def _draw(draw) -> bytes:
+    return draw()
+
+
 def write_report(result_dir, validation: dict | None = None, *,
                  name: str | None = None) -> tuple[Path, Path]:
     """Write ``report.html`` and ``report.md`` of ``result_dir/result.yaml``; return the paths.
@@ -509,7 +522,7 @@ def write_report(result_dir, validation: dict | None = None, *,
     if validation is None and (result_dir / VALIDATION_FILE).is_file():
         validation = yaml.safe_load((result_dir / VALIDATION_FILE).read_text())
 
-    figures: list[tuple[str, str, bytes]] = []  # (file name, caption, png)
+    figures: list[tuple[str, str, object]] = []  # (file name, caption, draw() -> png)
 
     h: list[str] = []
     m: list[str] = []
@@ -633,11 +646,11 @@ def write_report(result_dir, validation: dict | None = None, *,
         m.extend(f"| {n} | {_rotation_text(t)} |" for n, t in transforms.items())
         m.append("")
 
-    def add_fig(fname: str, caption: str, png: bytes):
-        figures.append((fname, caption, png))
-        b64 = base64.b64encode(png).decode("ascii")
-        h.append(f"<div class='fig'><img alt='{_esc(caption)}' src='data:image/png;base64,{b64}'>"
-                 f"<br><span class='muted'>{_esc(caption)}</span></div>")
+    def add_fig(fname: str, caption: str, draw):
+        """A figure at this place of the report: ``draw()`` gives its PNG, called once every
+        figure is known (they are drawn side by side: factorcal.parallel.map_forked)."""
+        figures.append((fname, caption, draw))
+        h.append(_FigureSlot(len(figures) - 1))
         m.append(f"![{caption}]({fname})\n")
 
     # --- pixel error maps -------------------------------------------------------------------
@@ -667,7 +680,7 @@ def write_report(result_dir, validation: dict | None = None, *,
             m.append("")
             add_fig(f"report_pixel_error_{_slug(tname)}.png",
                     f"{tname}: 1-sigma pixel error map",
-                    fig_pixel_error(tname, t, s, size, given, unit))
+                    functools.partial(fig_pixel_error, tname, t, s, size, given, unit))
 
     # --- correlations -----------------------------------------------------------------------
     if transforms:
@@ -677,7 +690,7 @@ def write_report(result_dir, validation: dict | None = None, *,
             if "covariance" in t:
                 add_fig(f"report_corr_{_slug(name)}.png",
                         f"{name}: correlation (rx ry rz tx ty tz)",
-                        fig_correlation(name, t["covariance"]))
+                        functools.partial(fig_correlation, name, t["covariance"]))
 
     # --- residuals --------------------------------------------------------------------------
     h.append("<h2>Residuals</h2>")
@@ -703,7 +716,7 @@ def write_report(result_dir, validation: dict | None = None, *,
     m.append("")
     if residuals:
         add_fig("report_whitened_rms.png", "whitened RMS per observation (1 expected)",
-                fig_whitened(residuals))
+                functools.partial(fig_whitened, residuals))
 
     # --- chi^2 consistency per noise level ------------------------------------------------------
     if chi2_groups:
@@ -739,13 +752,14 @@ def write_report(result_dir, validation: dict | None = None, *,
         for name, e in per_row.items():
             add_fig(f"report_hist_{_slug(name)}.png",
                     f"{name}: whitened residuals against N(0, 1)",
-                    fig_whitened_histogram(name, e["kind"], e["whitened"], e["outlier"]))
+                    functools.partial(fig_whitened_histogram, name, e["kind"], e["whitened"],
+                                      e["outlier"]))
             add_fig(f"report_time_{_slug(name)}.png",
                     f"{name}: whitened RMS per "
                     f"{'view' if e['kind'] in VIEW_KINDS else 'sample over time'} "
                     "(outliers in red)",
-                    fig_residual_time(name, e["kind"], e["t"], e["z"], e["whitened"].shape[1],
-                                      e["outlier"]))
+                    functools.partial(fig_residual_time, name, e["kind"], e["t"], e["z"],
+                                      e["whitened"].shape[1], e["outlier"]))
     elif residuals:
         h.append(f"<p class='muted'>No {RESIDUALS_FILE} beside result.yaml: no per-row "
                  "histograms (factorcal calibrate writes it).</p>")
@@ -754,7 +768,8 @@ def write_report(result_dir, validation: dict | None = None, *,
     h.append(f"<h2>Outliers ({len(outliers)})</h2>")
     m.append(f"## Outliers ({len(outliers)})\n")
     if outliers:
-        add_fig("report_outliers.png", "outlier z over time", fig_outliers(outliers))
+        add_fig("report_outliers.png", "outlier z over time",
+                functools.partial(fig_outliers, outliers))
         h.append("<div class='scroll'><table id='outliers'><tr><th class='l'>observation</th>"
                  "<th class='l'>file</th><th>line</th><th>t (s)</th><th>sample</th>"
                  "<th>item</th><th>z</th><th>weight</th></tr>")
@@ -783,11 +798,19 @@ def write_report(result_dir, validation: dict | None = None, *,
         h.extend(vh)
         m.extend(vm)
         for fname, caption, png in vfigs:
-            add_fig(fname, caption, png)
+            add_fig(fname, caption, functools.partial(bytes, png))
 
     h.append("</body></html>")
 
-    for fname, _, png in figures:
+    pngs = map_forked(_draw, [draw for _, _, draw in figures])
+    for k, line in enumerate(h):
+        if isinstance(line, _FigureSlot):
+            _, caption, _ = figures[line.index]
+            b64 = base64.b64encode(pngs[line.index]).decode("ascii")
+            h[k] = (f"<div class='fig'><img alt='{_esc(caption)}' "
+                    f"src='data:image/png;base64,{b64}'><br><span class='muted'>"
+                    f"{_esc(caption)}</span></div>")
+    for (fname, _, _), png in zip(figures, pngs):
         write_atomic(result_dir / fname, png)
     html_path = result_dir / "report.html"
     md_path = result_dir / "report.md"

@@ -1,5 +1,6 @@
 """factorcal.parallel: pieces of a solve side by side, results in item order, bit for bit the
 one-thread solve."""
+import os
 import pickle
 import threading
 import time
@@ -82,3 +83,71 @@ def test_the_solve_is_bit_for_bit_the_one_thread_solve(tmp_path, monkeypatch):
     assert a.iterations == b.iterations
     # the estimates and their covariance, as bytes: equal bits, not equal to a tolerance
     assert pickle.dumps((a.values, a.covariance)) == pickle.dumps((b.values, b.covariance))
+
+
+def _pid_after(seconds):
+    def piece(k):
+        time.sleep(seconds)
+        return k, os.getpid()
+    return piece
+
+
+def test_forked_pieces_run_in_two_processes_and_come_back_in_item_order(monkeypatch):
+    monkeypatch.setenv("FACTORCAL_THREADS", "2")
+    out = parallel.map_forked(_pid_after(0.1), range(6))
+    assert [k for k, _ in out] == list(range(6))
+    pids = {pid for _, pid in out}
+    assert os.getpid() in pids and len(pids) == 2
+    with pytest.raises(ChildProcessError):  # the child was waited for
+        os.waitpid(-1, os.WNOHANG)
+
+
+def test_what_the_child_fails_at_is_done_by_the_parent(monkeypatch):
+    """A piece that fails only in the child (as anything the child cannot finish) is done
+    again here: the result is complete; one that fails everywhere raises here, as the loop."""
+    monkeypatch.setenv("FACTORCAL_THREADS", "2")
+    parent = os.getpid()
+
+    def piece(k):
+        time.sleep(0.05)
+        if os.getpid() != parent:
+            raise RuntimeError("only in the child")
+        return k * 10
+
+    assert parallel.map_forked(piece, range(5)) == [0, 10, 20, 30, 40]
+
+    def bad(k):
+        time.sleep(0.05)
+        if k == 3:
+            raise ValueError("three")
+        return k
+
+    with pytest.raises(ValueError, match="three"):
+        parallel.map_forked(bad, range(6))
+    with pytest.raises(ChildProcessError):
+        os.waitpid(-1, os.WNOHANG)
+
+
+def test_one_worker_does_not_fork(monkeypatch):
+    monkeypatch.setenv("FACTORCAL_THREADS", "1")
+    assert {pid for _, pid in parallel.map_forked(_pid_after(0.0), range(4))} == {os.getpid()}
+
+
+def test_the_report_is_byte_for_byte_the_one_process_report(tmp_path, monkeypatch):
+    """write_report draws its figures in two processes (map_forked): the same files, byte
+    for byte, as drawn in one."""
+    from factorcal.report import write_diagnostics
+    from factorcal.report_html import write_report
+    from factorcal.result import write_result
+
+    sol = calibrate(simulate("crosswire_tracked", tmp_path / "d", seed=0, outliers=0.1))
+    files = {}
+    for threads in ("1", "2"):
+        monkeypatch.setenv("FACTORCAL_THREADS", threads)
+        out = tmp_path / f"out{threads}"
+        write_result(sol, out)
+        write_diagnostics(sol, out)
+        write_report(out, name="r")
+        files[threads] = {p.name: p.read_bytes() for p in sorted(out.iterdir())}
+    assert len([n for n in files["1"] if n.endswith(".png")]) >= 4
+    assert files["1"] == files["2"]
