@@ -752,3 +752,34 @@ def test_png_is_savefigs_tight_crop_byte_for_byte():
         tight.savefig(buf, format="png", dpi=100, bbox_inches="tight")
         plt.close(tight)
         assert _png(ours) == buf.getvalue()
+
+
+@pytest.mark.parametrize("m", [0, 2, 6])
+def test_residual_lines_are_the_bytes_csv_writer_writes(m):
+    """report.residual_lines against the csv.writer rows it replaced: text fields that need
+    quoting (a comma, a quote, a percent sign), NaN, infinities, -0, tiny and huge values, and
+    0 to MAX_COMPONENTS whitened components."""
+    import csv
+    import io
+
+    from factorcal.report import MAX_COMPONENTS, residual_lines
+
+    rng = np.random.default_rng(m)
+    n = 9
+    special = [np.nan, np.inf, -np.inf, -0.0, 1e-300, 1.23456789e15, 0.1, -2.5, 7.0]
+    e = {"kind": 'us "wire", %d', "source": "obs,1.csv",
+         "line": np.arange(2, 2 + n), "t": np.array(special) * 1.0000001,
+         "sample": rng.integers(0, 10**6, n), "item": rng.integers(0, 9, n),
+         "weight": np.array(special[::-1]), "outlier": rng.random(n) < 0.5,
+         "z": rng.normal(size=n) * 10.0 ** rng.integers(-8, 8, n),
+         "whitened": np.array(special * m).reshape(m, n).T.copy() if m else np.zeros((n, 0))}
+    label = "us/zph, 100%"
+    ref = io.StringIO()
+    w = csv.writer(ref, lineterminator="\n")
+    for k in range(n):
+        comp = [f"{x:.6g}" for x in e["whitened"][k]]
+        w.writerow([label, e["kind"], e["source"], int(e["line"][k]), repr(float(e["t"][k])),
+                    int(e["sample"][k]), int(e["item"][k]), f"{float(e['weight'][k]):.6g}",
+                    int(bool(e["outlier"][k])), f"{float(e['z'][k]):.6g}"]
+                   + comp + [""] * (MAX_COMPONENTS - len(comp)))
+    assert residual_lines(label, e) == ref.getvalue()
