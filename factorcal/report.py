@@ -206,28 +206,36 @@ def residual_lines(label: str, e: dict) -> str:
 
 def read_residual_rows(path) -> dict:
     """``residuals.csv`` back as {label: {kind, file, line, t, sample, item, weight, outlier,
-    z, whitened (n, m)}} (numpy arrays)."""
+    z, whitened (n, m)}} (numpy arrays). Rows by csv.reader, each observation's columns then
+    converted whole (a dict per row cost a third more)."""
     import csv
 
     import numpy as np
 
     by: dict = {}
     with open(path, newline="") as fh:
-        for row in csv.DictReader(fh):
-            by.setdefault(row["observation"], []).append(row)
+        rows = csv.reader(fh)
+        col = {name: i for i, name in enumerate(next(rows, []))}
+        for row in rows:
+            by.setdefault(row[col["observation"]], []).append(row)
     out = {}
     for label, rs in by.items():
-        m = sum(1 for k in range(MAX_COMPONENTS) if rs[0][f"z{k + 1}"] != "")
+        cols = list(zip(*rs))
+        m = sum(1 for k in range(MAX_COMPONENTS) if rs[0][col[f"z{k + 1}"]] != "")
+
+        def floats(name):
+            return np.array([float(x) for x in cols[col[name]]])
+
         out[label] = {
-            "kind": rs[0]["kind"], "file": rs[0]["file"],
-            "line": np.array([int(r["line"]) for r in rs]),
-            "t": np.array([float(r["t"]) for r in rs]),
-            "sample": np.array([int(r["sample"]) for r in rs]),
-            "item": np.array([int(r["item"]) for r in rs]),
-            "weight": np.array([float(r["weight"]) for r in rs]),
-            "outlier": np.array([r["outlier"] == "1" for r in rs]),
-            "z": np.array([float(r["z"]) for r in rs]),
-            "whitened": np.array([[float(r[f"z{k + 1}"]) for k in range(m)] for r in rs]),
+            "kind": rs[0][col["kind"]], "file": rs[0][col["file"]],
+            "line": np.array(cols[col["line"]], dtype=np.int64),
+            "t": floats("t"),
+            "sample": np.array(cols[col["sample"]], dtype=np.int64),
+            "item": np.array(cols[col["item"]], dtype=np.int64),
+            "weight": floats("weight"),
+            "outlier": np.array(cols[col["outlier"]]) == "1",
+            "z": floats("z"),
+            "whitened": np.array([floats(f"z{k + 1}") for k in range(m)]).T.reshape(len(rs), m),
         }
     return out
 
