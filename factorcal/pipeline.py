@@ -217,13 +217,16 @@ def detect_wires_observation(job: DetectionJob) -> dict:
         dets, settings, where=("dataset.yaml", f"targets.{name}.detect.wire_order"),
         choose_by_tracking=tracking_chooser(load, e["sensor"], name,
                                             [float(t) for t, _ in frames]))
-    rows, found = [], 0
+    # the lines csv.writer would write (a timestamp's text needs no quoting: the dataset's
+    # loader takes only names that parse as numbers), one f-string a row
+    lines, found = ["t,u,v,wire\n"], 0
     for (t_text, _), det in zip(frames, dets):
         if det.ok:
             found += 1
-            rows += [[t_text, f"{u:.3f}", f"{v:.3f}", j] for j, (u, v) in enumerate(det.points)]
-    write_atomic(job.out_file, _csv_text(["t", "u", "v", "wire"], rows))
-    return {"frames": len(frames), "found": found, "rows": len(rows),
+            lines += [f"{t_text},{u:.3f},{v:.3f},{j}\n"
+                      for j, (u, v) in enumerate(det.points.tolist())]
+    write_atomic(job.out_file, "".join(lines))
+    return {"frames": len(frames), "found": found, "rows": len(lines) - 1,
             "labelling": labels["labelling"]}
 
 
