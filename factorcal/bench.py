@@ -799,7 +799,10 @@ def cold_start(workdir: Path, n: int) -> dict:
         "t4 = time.perf_counter()\n"
         "print(json.dumps({'import_s': t1 - t0, 'load_s': t2 - t1, 'first_s': t3 - t2, "
         "'second_s': t4 - t3}))\n") % str(Path(workdir) / f"scale_{n}")
-    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    env = user_env()
+    subprocess.run([sys.executable, "-c", "import factorcal.dataset, factorcal.solve"],
+                   capture_output=True, env=env)  # compiles them: untimed
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
     if p.returncode != 0:
         raise RuntimeError(f"cold start: exit {p.returncode}: {p.stderr}")
     return {"frames": n, **json.loads(p.stdout.strip().splitlines()[-1])}
@@ -899,7 +902,15 @@ def detection_table(rows) -> list[str]:
     return lines
 
 
-def whole_job(workdir: Path, n: int) -> dict:
+def user_env() -> dict:
+    """The environment of a timed child process: this one's, less PYTHONDONTWRITEBYTECODE. A
+    user's installed factorcal has its bytecode (pip compiles it at install); where this
+    environment forbids writing it, every child would compile factorcal's modules from source
+    (0.16 s a process). A timed child's modules are compiled by an untimed run first."""
+    return {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+
+
+def whole_job(workdir: Path, n: int, warm_up: bool = True) -> dict:
     """Seed 002's whole job as a user runs it: ``factorcal calibrate`` (a new process: start,
     imports, detection of the wires in n rendered B-mode PNGs on every core, labelling,
     solve, covariance, result.yaml and report.html) on a Z-phantom recording of n frames whose
@@ -911,18 +922,25 @@ def whole_job(workdir: Path, n: int) -> dict:
 
     from .pipeline import frame_workers
 
-    d = simulate("zphantom_tracked", Path(workdir) / "whole_job", seed=0, n=n)
-    render_observations(d, quiet=True)
-    (d / "us_wires.csv").unlink()
-    t0 = time.perf_counter()
-    p = subprocess.run([sys.executable, "-m", "factorcal", "calibrate", str(d), "--out",
-                        str(Path(workdir) / "whole_job_result"), "--quiet"],
-                       capture_output=True, text=True)
-    seconds = time.perf_counter() - t0
-    if p.returncode != 0:
-        raise RuntimeError(f"whole job: factorcal calibrate exit {p.returncode}: {p.stderr}")
+    env = user_env()  # and a small job first, untimed, compiles what the job imports
+
+    def job(name: str, frames: int) -> tuple[Path, float]:
+        d = simulate("zphantom_tracked", Path(workdir) / name, seed=0, n=frames)
+        render_observations(d, quiet=True)
+        (d / "us_wires.csv").unlink()
+        out = Path(workdir) / f"{name}_result"
+        t0 = time.perf_counter()
+        p = subprocess.run([sys.executable, "-m", "factorcal", "calibrate", str(d), "--out",
+                            str(out), "--quiet"], capture_output=True, text=True, env=env)
+        if p.returncode != 0:
+            raise RuntimeError(f"whole job: factorcal calibrate exit {p.returncode}: {p.stderr}")
+        return out, time.perf_counter() - t0
+
+    if warm_up:  # (--quick: its figures are no targets)
+        job("whole_job_warm_up", 30)
+    out, seconds = job("whole_job", n)
     return {"frames": n, "seconds": seconds, "threads": frame_workers(),
-            "report": (Path(workdir) / "whole_job_result" / "report.html").is_file()}
+            "report": (out / "report.html").is_file()}
 
 
 def whole_job_table(row: dict) -> list[str]:
@@ -1129,7 +1147,7 @@ def run_bench(quick: bool = False, out_dir: Path | None = None, rigs=None, seeds
         say("\n".join(scaling_table(report["scaling"]) + [""] + cold_table(
             report["cold_start"])) + "\n", flush=True)
         report["whole_job"] = whole_job(tmp, WHOLE_JOB_FRAMES_QUICK if quick else
-                                        WHOLE_JOB_FRAMES)
+                                        WHOLE_JOB_FRAMES, warm_up=not quick)
         say("\n".join(whole_job_table(report["whole_job"])) + "\n", flush=True)
         report["active"] = active_calibration(tmp / "active", quick, rigs)
         say("\n".join(active_table(report["active"])) + "\n", flush=True)
