@@ -352,7 +352,8 @@ def _calibrate(dataset: Path, out: Path, quiet: bool, robust: str = "trim",
     with _output(OutputFolder(out)) as folder:  # checked and locked before any work
         staged = str(folder.path)
         ds = with_observations(dataset, folder.path, quiet=quiet, loaded=True,
-                               log=lambda line: print(line.replace(staged, folder.shown)))
+                               log=lambda line: print(line.replace(staged, folder.shown)),
+                               meanwhile=_import_later_steps)
         solution = _solve(ds, robust, quiet)
         if target is not None:  # issue 14: stop when certain
             from .active import verdict
@@ -371,6 +372,19 @@ def _calibrate(dataset: Path, out: Path, quiet: bool, robust: str = "trim",
               f"{', '.join(folder.removed)}")
     print(f"result: {out / 'result.yaml'}")
     return 0
+
+
+def _import_later_steps() -> None:
+    """The solve's and the report's modules (gtsam, SciPy, matplotlib: 0.9 s), imported while
+    child processes detect the images (pipeline.with_observations' ``meanwhile``)."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)  # as factorcal.report_html draws
+    import matplotlib.pyplot  # noqa: F401
+
+    from . import report_html, solve
+
+    del report_html, solve  # imported for later: their import is the point
 
 
 def _refuse_inside(out: Path, inputs: dict) -> None:

@@ -159,3 +159,132 @@ def map_forked(fn, items) -> list:
                 except OSError:
                     pass
     return [out[k] if k in out else fn(items[k]) for k in range(len(items))]
+
+
+def map_children(fn, items, n: int, *, chunk: int = 16, done=None, meanwhile=None) -> list:
+    """``[fn(x) for x in items]`` on n forked child processes (Linux): each takes chunks of
+    ``chunk`` items from a pipe of chunk indices and sends each chunk's results back pickled
+    as soon as it is done (``done(count)`` is then called here, e.g. a progress bar's update).
+    Processes, not threads: this process is then free for ``meanwhile()`` (run while the
+    children work, e.g. the imports of the next steps), which on a thread would hold the GIL
+    the workers need (measured: threads lost more than the imports cost).
+
+    A child that fails (an error in fn, an interrupt) stops every child; the items not
+    delivered are then done here in item order, so the first error in item order is raised
+    by this process as a loop would raise it. The children write nothing else and leave by
+    ``os._exit`` (no exit handlers, no buffers flushed)."""
+    import pickle
+    import queue
+    import struct
+
+    items = list(items)
+    chunks = [range(s, min(s + chunk, len(items))) for s in range(0, len(items), chunk)]
+    todo_r, todo_w = os.pipe()
+    with os.fdopen(todo_w, "wb") as fh:  # every index before the forks (at most 16,384)
+        fh.write(b"".join(struct.pack("<I", c) for c in range(len(chunks))))
+    children, reads = [], []
+    inbox: queue.SimpleQueue = queue.SimpleQueue()
+    import cv2
+
+    # OpenCV's worker threads are stopped before the forks and started again after: a child
+    # has none of them, and one that asked for its parent's pool waited for ever (seen after
+    # a solve had run OpenCV's closed forms on threads); the children are the parallel work
+    cv_threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        for _ in range(n):
+            read_end, write_end = os.pipe()
+            pid = os.fork()
+            if pid == 0:  # a child: take chunks until none is left
+                code = 1
+                try:
+                    for r in reads + [read_end]:
+                        os.close(r)
+                    out = os.fdopen(write_end, "wb")
+                    while len(got := os.read(todo_r, 4)) == 4:
+                        c = struct.unpack("<I", got)[0]
+                        try:
+                            results = [fn(items[k]) for k in chunks[c]]
+                        except BaseException:  # noqa: BLE001 - the parent does it again
+                            results = None  # "failed": the parent stops every child
+                        data = pickle.dumps((c, results), protocol=pickle.HIGHEST_PROTOCOL)
+                        out.write(struct.pack("<Q", len(data)) + data)
+                        out.flush()
+                        if results is None:
+                            break
+                    out.close()
+                    code = 0
+                except BaseException:  # noqa: BLE001 - the parent does these items again
+                    pass
+                finally:
+                    os._exit(code)
+            os.close(write_end)
+            children.append(pid)
+            reads.append(read_end)
+        os.close(todo_r)
+        todo_r = None
+
+        def reader(fd):  # one per child: its messages into the inbox, then None
+            with os.fdopen(fd, "rb") as fh:
+                while len(head := fh.read(8)) == 8:
+                    inbox.put(pickle.loads(fh.read(struct.unpack("<Q", head)[0])))
+            inbox.put(None)
+
+        for fd in reads:
+            threading.Thread(target=reader, args=(fd,), daemon=True).start()
+        reads = []
+        if meanwhile is not None:
+            try:
+                meanwhile()
+            except Exception:  # noqa: BLE001 - e.g. an import: the step that needs it raises
+                pass
+        out: list = [None] * len(items)
+        got = [False] * len(items)
+        open_children = len(children)
+        while open_children:
+            msg = inbox.get()
+            if msg is None:
+                open_children -= 1
+                continue
+            c, results = msg
+            if results is None:  # a child failed: no more work is handed out
+                _stop(children)
+                break
+            for k, res in zip(chunks[c], results):
+                out[k], got[k] = res, True
+            if done is not None:
+                done(len(results))
+        for pid in children:
+            try:
+                os.waitpid(pid, 0)
+            except ChildProcessError:  # reaped by _stop
+                pass
+        children = []
+        if not all(got):
+            for k in range(len(items)):  # the first error in item order is raised here
+                if not got[k]:
+                    out[k] = fn(items[k])
+                    if done is not None:
+                        done(1)
+        return out
+    finally:
+        if todo_r is not None:
+            os.close(todo_r)
+        for fd in reads:
+            os.close(fd)
+        _stop(children)
+        cv2.setNumThreads(cv_threads)
+
+
+def _stop(pids) -> None:
+    """Kill and reap child processes still running (an error or an interrupt here)."""
+    for pid in pids:
+        try:
+            os.kill(pid, 9)
+        except OSError:
+            pass
+    for pid in pids:
+        try:
+            os.waitpid(pid, 0)
+        except OSError:
+            pass

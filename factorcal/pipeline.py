@@ -92,26 +92,46 @@ def progress_bar(iterable, desc: str, unit: str, show: bool = True, total: int |
 
 
 def frame_workers() -> int:
-    """Threads for per-frame detection: the cores this process may use. OpenCV and numpy
-    release the GIL in the heavy steps (PNG decoding, blurs, thresholds, partitions), so
-    threads scale: two detect 3,000 rendered Z-phantom frames (read and segmented) in 4.5 ms a
-    frame against 9.0 ms on one, on a 2-core machine."""
+    """Workers for per-frame detection (processes on Linux, else threads): the cores this
+    process may use. Two detect 3,000 rendered Z-phantom frames (read and segmented) in
+    about 2.6 ms a frame against 5.1 ms on one, on a 2-core machine (threads and processes
+    alike: OpenCV and numpy release the GIL in the heavy steps)."""
     try:
         return max(1, len(os.sched_getaffinity(0)))
     except AttributeError:  # not Linux
         return max(1, os.cpu_count() or 1)
 
 
+#: Work for this process while the first map_frames' children detect (with_observations'
+#: ``meanwhile``): taken by that call, run once.
+_MEANWHILE: list = []
+
+
 def map_frames(fn, items, desc: str, unit: str, show: bool = True) -> list:
-    """``[fn(item) for item in items]``, in order, on :func:`frame_workers` threads, with a
+    """``[fn(item) for item in items]``, in order, on :func:`frame_workers` cores, with a
     progress bar (:func:`progress_bar`). The first error in item order is raised, as a loop
-    would raise it, and the frames not yet started are cancelled. ``fn`` must be thread safe
-    (the detectors keep their scratch buffers per thread). OpenCV's own threads are set to
-    one meanwhile: the frames are the parallel work."""
+    would raise it, and the frames not yet started are not started.
+
+    On Linux the frames go to forked child processes (factorcal.parallel.map_children), and
+    this process runs the pending ``meanwhile`` work of :func:`with_observations` (the next
+    steps' imports) while they detect; elsewhere to threads (``fn`` must then be thread safe:
+    the detectors keep their scratch buffers per thread), with OpenCV's own threads set to one
+    meanwhile (the frames are the parallel work)."""
     items = list(items)
     n = min(frame_workers(), len(items))
+    meanwhile = _MEANWHILE.pop() if _MEANWHILE else None
     if n <= 1:
+        if meanwhile is not None:
+            meanwhile()
         return [fn(x) for x in progress_bar(items, desc, unit, show)]
+    if sys.platform.startswith("linux"):
+        from .parallel import map_children
+
+        bar = progress_bar(None, desc, unit, show, total=len(items))
+        try:
+            return map_children(fn, items, n, done=bar.update, meanwhile=meanwhile)
+        finally:
+            bar.close()
     from concurrent.futures import ThreadPoolExecutor
 
     import cv2
@@ -315,12 +335,15 @@ def needs_detection(dataset) -> bool:
     return bool(isinstance(obs, list) and pending_observations(dataset, doc))
 
 
-def with_observations(dataset, out, *, quiet: bool = False, log=print, loaded: bool = False):
+def with_observations(dataset, out, *, quiet: bool = False, log=print, loaded: bool = False,
+                      meanwhile=None):
     """The dataset to solve: ``dataset`` itself when nothing needs detecting, else a working
     copy ``out/dataset`` with the detected CSVs (written all-or-nothing; the input dataset is
     left as it is). ``log`` gets one line per detected observation unless ``quiet``. Returns
     its folder, or with ``loaded`` the dataset loaded (the working copy's check load itself,
-    not a second one)."""
+    not a second one). ``meanwhile()``: work for this process while the first detector's
+    frames are detected by child processes (map_frames), e.g. the next steps' imports; not
+    run when nothing is detected that way."""
     from .dataset import dataset_dir, load_dataset
 
     dataset = dataset_dir(dataset)  # the folder, or its dataset.yaml; any other file refused
@@ -338,6 +361,7 @@ def with_observations(dataset, out, *, quiet: bool = False, log=print, loaded: b
         raise InputError(str(out), "--out", "an output folder other than the dataset's parent",
                          Finding("it would overwrite the dataset's own copy"))
     made_out = not Path(out).exists()  # a failed detection leaves no empty --out behind
+    _MEANWHILE[:] = [meanwhile] if meanwhile is not None else []
     try:
         ds = _detect_into(dataset, doc, pending, images_src, work, quiet, log)
         return ds if loaded else ds.path
@@ -345,6 +369,8 @@ def with_observations(dataset, out, *, quiet: bool = False, log=print, loaded: b
         if made_out and Path(out).is_dir() and not any(Path(out).iterdir()):
             Path(out).rmdir()
         raise
+    finally:
+        _MEANWHILE.clear()
 
 
 def _detect_into(dataset: Path, doc: dict, pending: list, images_src: Path, work: Path,

@@ -151,3 +151,48 @@ def test_the_report_is_byte_for_byte_the_one_process_report(tmp_path, monkeypatc
         files[threads] = {p.name: p.read_bytes() for p in sorted(out.iterdir())}
     assert len([n for n in files["1"] if n.endswith(".png")]) >= 4
     assert files["1"] == files["2"]
+
+
+def test_children_map_in_item_order_while_this_process_does_its_own_work():
+    """map_children: the results in item order from two processes, done() counting every item,
+    and meanwhile() run here while the children work (it ends before the last of them)."""
+    counted, marks = [], {}
+
+    def meanwhile():
+        marks["meanwhile"] = (os.getpid(), time.perf_counter())
+
+    def piece(k):
+        time.sleep(0.02)
+        return k, os.getpid(), time.perf_counter()
+
+    out = parallel.map_children(piece, range(40), 2, chunk=3, done=counted.append,
+                                meanwhile=meanwhile)
+    assert [k for k, _, _ in out] == list(range(40)) and sum(counted) == 40
+    assert len({pid for _, pid, _ in out}) == 2 and os.getpid() not in {p for _, p, _ in out}
+    assert marks["meanwhile"][0] == os.getpid()
+    assert marks["meanwhile"][1] < max(t for _, _, t in out)
+    with pytest.raises(ChildProcessError):
+        os.waitpid(-1, os.WNOHANG)
+
+
+def test_children_stop_at_a_failure_and_the_first_error_in_item_order_is_raised_here():
+    parent = os.getpid()
+
+    def piece(k):
+        time.sleep(0.01)
+        if k in (7, 30):
+            raise KeyError(f"item {k}")
+        return k
+
+    with pytest.raises(KeyError, match="item 7"):
+        parallel.map_children(piece, range(60), 2, chunk=2)
+    with pytest.raises(ChildProcessError):
+        os.waitpid(-1, os.WNOHANG)
+
+    def dies_in_a_child(k):  # a child killed outright (no message): its items done here
+        if k == 5 and os.getpid() != parent:
+            os.kill(os.getpid(), 9)
+        return k * 2
+
+    assert parallel.map_children(dies_in_a_child, range(20), 2, chunk=2) == \
+        [k * 2 for k in range(20)]

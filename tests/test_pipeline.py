@@ -402,8 +402,9 @@ def test_detection_on_demand_shows_a_bar_on_a_terminal_only(tmp_path, monkeypatc
 
 
 def test_frames_are_mapped_in_order_and_the_first_error_is_raised(monkeypatch):
-    """map_frames on threads gives what a loop gives, raises the error of the first failing
-    item (as the loop would, not the one a thread hit first) and restores OpenCV's threads."""
+    """map_frames on worker processes (threads off Linux) gives what a loop gives, raises the
+    error of the first failing item (as the loop would, not the one a worker hit first) and
+    restores OpenCV's threads."""
     import time
 
     monkeypatch.setattr(pipeline, "frame_workers", lambda: 3)
@@ -428,7 +429,7 @@ def test_frames_are_mapped_in_order_and_the_first_error_is_raised(monkeypatch):
 
 
 def test_frames_detected_on_threads_equal_those_detected_on_one(tmp_path, monkeypatch):
-    """The Z phantom's rendered frames detected on demand with 1 and 3 threads: the same
+    """The Z phantom's rendered frames detected on demand by 1 and 3 workers: the same
     observation CSV, byte for byte."""
     d = _rendered_zphantom(tmp_path)
     csv_of = {}
