@@ -46,7 +46,6 @@ from typing import Any
 
 import numpy as np
 import yaml
-from scipy.spatial.transform import Rotation
 
 from factorcal.errors import Finding, InputError
 from factorcal.errors import Shown as _Shown
@@ -350,6 +349,10 @@ class Dataset:
 def quat_wxyz_to_matrix(q: np.ndarray) -> np.ndarray:
     """Unit quaternions (N, 4) or (4,) in (w, x, y, z) order -> rotation matrices (SciPy's
     conversion; SciPy takes scalar-last, hence the roll)."""
+    # imported here, not with the module: factorcal.pipeline imports this module before a
+    # detection starts, and SciPy's 0.3 s import is better spent while the frames are detected
+    from scipy.spatial.transform import Rotation
+
     q = np.asarray(q, dtype=float)
     return Rotation.from_quat(np.roll(q, -1, axis=-1)).as_matrix()
 
@@ -1374,6 +1377,8 @@ def _check_length_unit(unit: str, scale: float, edges: list[Edge],
 
 def _rotvec_angle_axis(R: np.ndarray):
     """(N, 3, 3) -> angle (N,) in [0, pi] and unit axis (N, 3) (SciPy's rotation vector)."""
+    from scipy.spatial.transform import Rotation
+
     rv = Rotation.from_matrix(R).as_rotvec()
     th = np.linalg.norm(rv, axis=1)
     return th, rv / np.maximum(th, 1e-300)[:, None]
@@ -1399,6 +1404,8 @@ def _reorder_quaternions(R: np.ndarray, shift: int) -> np.ndarray:
     """The rotations a stream would have with its quaternion columns read ``shift`` places
     further: q_true = roll(q_read, shift) in (w, x, y, z) order (+1: the file holds x, y, z, w
     under a w, x, y, z header; -1: the other way round)."""
+    from scipy.spatial.transform import Rotation
+
     q = Rotation.from_matrix(R).as_quat()[:, [3, 0, 1, 2]]  # w, x, y, z
     return quat_wxyz_to_matrix(np.roll(q, shift, axis=1))
 
