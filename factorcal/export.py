@@ -56,7 +56,6 @@ from xml.sax.saxutils import quoteattr
 
 import numpy as np
 import yaml
-from scipy.spatial.transform import Rotation
 
 from .errors import InputError
 from .lie import skew
@@ -290,6 +289,8 @@ def _nums(a) -> str:
 
 
 def _quat_xyzw(R) -> np.ndarray:
+    from scipy.spatial.transform import Rotation  # at first use: dataset.quat_wxyz_to_matrix
+
     q = Rotation.from_matrix(R).as_quat()  # x, y, z, w
     return -q if q[3] < 0 else q
 
@@ -659,6 +660,8 @@ def urdf_rpy(R) -> np.ndarray:
     """URDF's rpy of a rotation: fixed-axis roll (x), pitch (y), yaw (z), R = Rz Ry Rx."""
     with warnings.catch_warnings():  # gimbal lock still gives a valid triple
         warnings.simplefilter("ignore", UserWarning)
+        from scipy.spatial.transform import Rotation
+
         return Rotation.from_matrix(R).as_euler("xyz")
 
 

@@ -6,7 +6,6 @@ from pathlib import Path
 
 import numpy as np
 import yaml
-from scipy.spatial.transform import Rotation
 
 from .files import write_atomic  # noqa: F401  (re-exported: result.write_atomic)
 from .lie import to_matrix
@@ -37,6 +36,8 @@ def pose_entry(R, t, cov, scale):
     S = np.diag([1.0] * 3 + [to_unit] * 3)
     cov_u = S @ cov @ S
     t_u = np.asarray(t) * to_unit
+    from scipy.spatial.transform import Rotation  # at first use: dataset.quat_wxyz_to_matrix
+
     q = Rotation.from_matrix(R).as_quat()  # x, y, z, w
     q = np.array([q[3], q[0], q[1], q[2]])
     if q[0] < 0:
