@@ -939,15 +939,15 @@ def whole_job(workdir: Path, n: int, warm_up: bool = True) -> dict:
     if warm_up:  # (--quick: its figures are no targets)
         job("whole_job_warm_up", 30)
     out, seconds = job("whole_job", n)
-    return {"frames": n, "seconds": seconds, "threads": frame_workers(),
+    return {"frames": n, "seconds": seconds, "workers": frame_workers(),
             "report": (out / "report.html").is_file()}
 
 
 def whole_job_table(row: dict) -> list[str]:
     return ["## Whole job: rendered Z-phantom PNGs to report.html (`factorcal calibrate`, a new "
-            "process)", "", "| frames | detection threads | wall seconds | report.html |",
+            "process)", "", "| frames | detection workers | wall seconds | report.html |",
             "|---|---|---|---|",
-            f"| {row['frames']} | {row['threads']} | {row['seconds']:.1f} | "
+            f"| {row['frames']} | {row['workers']} | {row['seconds']:.1f} | "
             f"{'written' if row['report'] else 'MISSING'} |"]
 
 
