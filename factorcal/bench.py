@@ -910,11 +910,12 @@ def user_env() -> dict:
     return {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
 
 
-def whole_job(workdir: Path, n: int, warm_up: bool = True) -> dict:
+def whole_job(workdir: Path, n: int, repeats: int = 3, warm_up: bool = True) -> dict:
     """Seed 002's whole job as a user runs it: ``factorcal calibrate`` (a new process: start,
     imports, detection of the wires in n rendered B-mode PNGs on every core, labelling,
     solve, covariance, result.yaml and report.html) on a Z-phantom recording of n frames whose
-    only observations are its images; wall seconds."""
+    only observations are its images; the median wall seconds of ``repeats`` runs (each into
+    a new folder), as the solve table takes the median of its repeats."""
     import subprocess
     import sys
 
@@ -924,30 +925,35 @@ def whole_job(workdir: Path, n: int, warm_up: bool = True) -> dict:
 
     env = user_env()  # and a small job first, untimed, compiles what the job imports
 
-    def job(name: str, frames: int) -> tuple[Path, float]:
+    def recording(name: str, frames: int) -> Path:
         d = simulate("zphantom_tracked", Path(workdir) / name, seed=0, n=frames)
         render_observations(d, quiet=True)
         (d / "us_wires.csv").unlink()
-        out = Path(workdir) / f"{name}_result"
+        return d
+
+    def job(d: Path, out: Path) -> float:
         t0 = time.perf_counter()
         p = subprocess.run([sys.executable, "-m", "factorcal", "calibrate", str(d), "--out",
                             str(out), "--quiet"], capture_output=True, text=True, env=env)
         if p.returncode != 0:
             raise RuntimeError(f"whole job: factorcal calibrate exit {p.returncode}: {p.stderr}")
-        return out, time.perf_counter() - t0
+        return time.perf_counter() - t0
 
     if warm_up:  # (--quick: its figures are no targets)
-        job("whole_job_warm_up", 30)
-    out, seconds = job("whole_job", n)
-    return {"frames": n, "seconds": seconds, "workers": frame_workers(),
-            "report": (out / "report.html").is_file()}
+        job(recording("whole_job_warm_up", 30), Path(workdir) / "whole_job_warm_up_result")
+    d = recording("whole_job", n)
+    outs = [Path(workdir) / f"whole_job_result_{k}" for k in range(repeats)]
+    seconds = [job(d, out) for out in outs]
+    return {"frames": n, "seconds": float(np.median(seconds)), "runs_s": seconds,
+            "workers": frame_workers(), "report": all((o / "report.html").is_file() for o in outs)}
 
 
 def whole_job_table(row: dict) -> list[str]:
     return ["## Whole job: rendered Z-phantom PNGs to report.html (`factorcal calibrate`, a new "
-            "process)", "", "| frames | detection workers | wall seconds | report.html |",
-            "|---|---|---|---|",
-            f"| {row['frames']} | {row['workers']} | {row['seconds']:.1f} | "
+            "process)", "", "| frames | detection workers | median wall seconds (runs) | "
+            "report.html |", "|---|---|---|---|",
+            f"| {row['frames']} | {row['workers']} | {row['seconds']:.1f} ("
+            f"{', '.join(f'{x:.1f}' for x in row.get('runs_s', [row['seconds']]))}) | "
             f"{'written' if row['report'] else 'MISSING'} |"]
 
 
@@ -1147,7 +1153,8 @@ def run_bench(quick: bool = False, out_dir: Path | None = None, rigs=None, seeds
         say("\n".join(scaling_table(report["scaling"]) + [""] + cold_table(
             report["cold_start"])) + "\n", flush=True)
         report["whole_job"] = whole_job(tmp, WHOLE_JOB_FRAMES_QUICK if quick else
-                                        WHOLE_JOB_FRAMES, warm_up=not quick)
+                                        WHOLE_JOB_FRAMES, repeats=1 if quick else 3,
+                                        warm_up=not quick)
         say("\n".join(whole_job_table(report["whole_job"])) + "\n", flush=True)
         report["active"] = active_calibration(tmp / "active", quick, rigs)
         say("\n".join(active_table(report["active"])) + "\n", flush=True)
