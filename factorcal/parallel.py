@@ -194,7 +194,12 @@ def map_children(fn, items, n: int, *, chunk: int = 16, done=None, meanwhile=Non
     try:
         for _ in range(n):
             read_end, write_end = os.pipe()
-            pid = os.fork()
+            try:
+                pid = os.fork()
+            except OSError:  # no more processes allowed: the children so far (or none) do it
+                os.close(read_end)
+                os.close(write_end)
+                break
             if pid == 0:  # a child: take chunks until none is left
                 code = 1
                 try:

@@ -196,3 +196,15 @@ def test_children_stop_at_a_failure_and_the_first_error_in_item_order_is_raised_
 
     assert parallel.map_children(dies_in_a_child, range(20), 2, chunk=2) == \
         [k * 2 for k in range(20)]
+
+
+def test_no_process_to_fork_leaves_the_work_here(monkeypatch):
+    """os.fork refused (a process limit): the items are done in this process."""
+    def refused():
+        raise OSError(11, "Resource temporarily unavailable")
+
+    monkeypatch.setattr(os, "fork", refused)
+    ran = []
+    assert parallel.map_children(lambda k: k + 1, range(10), 2, chunk=3,
+                                 meanwhile=lambda: ran.append(1)) == list(range(1, 11))
+    assert ran == [1]
