@@ -104,83 +104,44 @@ if hasattr(os, "register_at_fork"):
 def map_forked(fn, items) -> list:
     """``[fn(x) for x in items]`` shared with a forked child process (Linux, two or more
     :func:`workers`): for work that holds the GIL, e.g. matplotlib's drawing, where threads
-    cannot run side by side. The two processes take the items one at a time from a pipe of
-    their indices; the child sends its results back pickled (they must pickle) when it has
-    no more to take. Whatever the child does not deliver (it failed, or was stopped) is done
-    here afterwards, so an error is raised by this process as the loop would raise it. The
-    child writes nothing else (it leaves by ``os._exit``: no exit handlers, no buffers
-    flushed)."""
-    import pickle
-    import struct
+    cannot run side by side. This process and the child take the items one at a time
+    (:func:`map_children` with ``here``); results must pickle. Elsewhere, or with one worker,
+    or from inside a piece of :func:`map_ordered`, a plain loop."""
     import sys
 
     items = list(items)
     if (len(items) < 2 or workers() < 2 or not sys.platform.startswith("linux")
-            or getattr(_LOCAL, "inside", False) or len(items) > 16384):
+            or getattr(_LOCAL, "inside", False)):
         return [fn(x) for x in items]
-    queue_r, queue_w = os.pipe()
-    with os.fdopen(queue_w, "wb") as fh:  # every index before the fork: reads then see EOF
-        fh.write(b"".join(struct.pack("<H", k) for k in range(len(items))))
-    result_r, result_w = os.pipe()
-    pid = os.fork()
-    if pid == 0:  # the child: take, compute, send everything at the end
-        code = 1
-        try:
-            os.close(result_r)
-            done = []
-            while len(got := os.read(queue_r, 2)) == 2:
-                k = struct.unpack("<H", got)[0]
-                done.append((k, fn(items[k])))
-            with os.fdopen(result_w, "wb") as fh:
-                fh.write(pickle.dumps(done, protocol=pickle.HIGHEST_PROTOCOL))
-            code = 0
-        except BaseException:  # noqa: BLE001 - the parent does these items again
-            pass
-        finally:
-            os._exit(code)
-    os.close(result_w)
-    out: dict = {}
-    waited = False
-    with os.fdopen(queue_r, "rb", buffering=0) as queue, os.fdopen(result_r, "rb") as results:
-        try:
-            while len(got := queue.read(2)) == 2:
-                k = struct.unpack("<H", got)[0]
-                out[k] = fn(items[k])
-            data = results.read()
-            _, status = os.waitpid(pid, 0)
-            waited = True
-            if status == 0 and data:
-                out.update(pickle.loads(data))
-        finally:
-            if not waited:  # an error or an interrupt here: the child's work is not wanted
-                try:
-                    os.kill(pid, 9)
-                    os.waitpid(pid, 0)
-                except OSError:
-                    pass
-    return [out[k] if k in out else fn(items[k]) for k in range(len(items))]
+    return map_children(fn, items, workers() - 1, chunk=1, here=True)
 
 
-def map_children(fn, items, n: int, *, chunk: int = 16, done=None, meanwhile=None) -> list:
+def map_children(fn, items, n: int, *, chunk: int = 16, done=None, meanwhile=None,
+                 here: bool = False) -> list:
     """``[fn(x) for x in items]`` on n forked child processes (Linux): each takes chunks of
     ``chunk`` items from a pipe of chunk indices and sends each chunk's results back pickled
     as soon as it is done (``done(count)`` is then called here, e.g. a progress bar's update).
     Processes, not threads: this process is then free for ``meanwhile()`` (run while the
     children work, e.g. the imports of the next steps), which on a thread would hold the GIL
-    the workers need (measured: threads lost more than the imports cost).
+    the workers need (measured: threads lost more than the imports cost); with ``here`` it
+    then takes chunks too.
 
-    A child that fails (an error in fn, an interrupt) stops every child; the items not
-    delivered are then done here in item order, so the first error in item order is raised
-    by this process as a loop would raise it. The children write nothing else and leave by
-    ``os._exit`` (no exit handlers, no buffers flushed)."""
+    A failure (an error in fn, an interrupt, a child that dies) stops every child; the items
+    not delivered are then done here in item order, so the first error in item order is
+    raised by this process as a loop would raise it. The children write nothing else and
+    leave by ``os._exit`` (no exit handlers, no buffers flushed). Where no process can be
+    forked, the items are done here."""
     import pickle
     import queue
     import struct
 
     items = list(items)
     chunks = [range(s, min(s + chunk, len(items))) for s in range(0, len(items), chunk)]
+    if len(chunks) > 16384:  # the pipe of indices must take them all before any is read
+        return map_children(fn, items, n, chunk=-(-len(items) // 16384), done=done,
+                            meanwhile=meanwhile, here=here)
     todo_r, todo_w = os.pipe()
-    with os.fdopen(todo_w, "wb") as fh:  # every index before the forks (at most 16,384)
+    with os.fdopen(todo_w, "wb") as fh:  # every index before the forks
         fh.write(b"".join(struct.pack("<I", c) for c in range(len(chunks))))
     children, reads = [], []
     inbox: queue.SimpleQueue = queue.SimpleQueue()
@@ -191,6 +152,11 @@ def map_children(fn, items, n: int, *, chunk: int = 16, done=None, meanwhile=Non
     # a solve had run OpenCV's closed forms on threads); the children are the parallel work
     cv_threads = cv2.getNumThreads()
     cv2.setNumThreads(1)
+
+    def take():  # the next chunk index from the pipe, or None when none is left
+        got = os.read(todo_r, 4)
+        return struct.unpack("<I", got)[0] if len(got) == 4 else None
+
     try:
         for _ in range(n):
             read_end, write_end = os.pipe()
@@ -206,8 +172,7 @@ def map_children(fn, items, n: int, *, chunk: int = 16, done=None, meanwhile=Non
                     for r in reads + [read_end]:
                         os.close(r)
                     out = os.fdopen(write_end, "wb")
-                    while len(got := os.read(todo_r, 4)) == 4:
-                        c = struct.unpack("<I", got)[0]
+                    while (c := take()) is not None:
                         try:
                             results = [fn(items[k]) for k in chunks[c]]
                         except BaseException:  # noqa: BLE001 - the parent does it again
@@ -226,8 +191,6 @@ def map_children(fn, items, n: int, *, chunk: int = 16, done=None, meanwhile=Non
             os.close(write_end)
             children.append(pid)
             reads.append(read_end)
-        os.close(todo_r)
-        todo_r = None
 
         def reader(fd):  # one per child: its messages into the inbox, then None
             with os.fdopen(fd, "rb") as fh:
@@ -245,7 +208,19 @@ def map_children(fn, items, n: int, *, chunk: int = 16, done=None, meanwhile=Non
                 pass
         out: list = [None] * len(items)
         got = [False] * len(items)
-        open_children = len(children)
+        failed = False
+        if here:
+            try:
+                while (c := take()) is not None:
+                    for k in chunks[c]:
+                        out[k], got[k] = fn(items[k]), True
+                    if done is not None:
+                        done(len(chunks[c]))
+            except Exception:  # noqa: BLE001 - raised again below, in item order
+                failed = True
+        os.close(todo_r)
+        todo_r = None
+        open_children = 0 if failed else len(children)
         while open_children:
             msg = inbox.get()
             if msg is None:
@@ -253,24 +228,18 @@ def map_children(fn, items, n: int, *, chunk: int = 16, done=None, meanwhile=Non
                 continue
             c, results = msg
             if results is None:  # a child failed: no more work is handed out
-                _stop(children)
                 break
             for k, res in zip(chunks[c], results):
                 out[k], got[k] = res, True
             if done is not None:
                 done(len(results))
-        for pid in children:
-            try:
-                os.waitpid(pid, 0)
-            except ChildProcessError:  # reaped by _stop
-                pass
+        _stop(children)  # those still running after a failure; the others are reaped
         children = []
-        if not all(got):
-            for k in range(len(items)):  # the first error in item order is raised here
-                if not got[k]:
-                    out[k] = fn(items[k])
-                    if done is not None:
-                        done(1)
+        for k in range(len(items)):  # what was not delivered, in item order: the first
+            if not got[k]:           # error in item order is raised here
+                out[k] = fn(items[k])
+                if done is not None:
+                    done(1)
         return out
     finally:
         if todo_r is not None:
