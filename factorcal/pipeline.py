@@ -106,17 +106,23 @@ def frame_workers() -> int:
 #: ``meanwhile``): taken by that call, run once.
 _MEANWHILE: list = []
 
+#: map_frames forks worker processes from this many frames on, else it runs threads: forking
+#: and the children's first frames cost 50-70 ms (the bench's 50- and 80-frame rendered twins:
+#: 2.3 -> 3.2 ms a frame on processes), which 190 PLUS frames already repay (1.8 -> 1.3).
+MIN_FRAMES_FOR_PROCESSES = 128
+
 
 def map_frames(fn, items, desc: str, unit: str, show: bool = True) -> list:
     """``[fn(item) for item in items]``, in order, on :func:`frame_workers` cores, with a
     progress bar (:func:`progress_bar`). The first error in item order is raised, as a loop
     would raise it, and the frames not yet started are not started.
 
-    On Linux the frames go to forked child processes (factorcal.parallel.map_children), and
-    this process runs the pending ``meanwhile`` work of :func:`with_observations` (the next
-    steps' imports) while they detect; elsewhere to threads (``fn`` must then be thread safe:
-    the detectors keep their scratch buffers per thread), with OpenCV's own threads set to one
-    meanwhile (the frames are the parallel work)."""
+    On Linux, from MIN_FRAMES_FOR_PROCESSES frames on, the frames go to forked child processes
+    (factorcal.parallel.map_children), and this process runs the pending ``meanwhile`` work of
+    :func:`with_observations` (the next steps' imports) while they detect; else to threads
+    (``fn`` must then be thread safe: the detectors keep their scratch buffers per thread),
+    with OpenCV's own threads set to one meanwhile (the frames are the parallel work), after
+    the ``meanwhile`` work."""
     items = list(items)
     n = min(frame_workers(), len(items))
     meanwhile = _MEANWHILE.pop() if _MEANWHILE else None
@@ -124,7 +130,7 @@ def map_frames(fn, items, desc: str, unit: str, show: bool = True) -> list:
         if meanwhile is not None:
             meanwhile()
         return [fn(x) for x in progress_bar(items, desc, unit, show)]
-    if sys.platform.startswith("linux"):
+    if sys.platform.startswith("linux") and len(items) >= MIN_FRAMES_FOR_PROCESSES:
         from .parallel import map_children
 
         bar = progress_bar(None, desc, unit, show, total=len(items))
@@ -136,6 +142,8 @@ def map_frames(fn, items, desc: str, unit: str, show: bool = True) -> list:
 
     import cv2
 
+    if meanwhile is not None:
+        meanwhile()
     cv_threads = cv2.getNumThreads()
     cv2.setNumThreads(1)
     pool = ThreadPoolExecutor(n, thread_name_prefix="factorcal-detect")

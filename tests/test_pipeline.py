@@ -401,13 +401,15 @@ def test_detection_on_demand_shows_a_bar_on_a_terminal_only(tmp_path, monkeypatc
             assert text == ""
 
 
-def test_frames_are_mapped_in_order_and_the_first_error_is_raised(monkeypatch):
-    """map_frames on worker processes (threads off Linux) gives what a loop gives, raises the
-    error of the first failing item (as the loop would, not the one a worker hit first) and
-    restores OpenCV's threads."""
+@pytest.mark.parametrize("processes_from", [0, 10**9])
+def test_frames_are_mapped_in_order_and_the_first_error_is_raised(monkeypatch, processes_from):
+    """map_frames on worker processes (Linux, enough frames) and on threads gives what a loop
+    gives, raises the error of the first failing item (as the loop would, not the one a
+    worker hit first) and restores OpenCV's threads."""
     import time
 
     monkeypatch.setattr(pipeline, "frame_workers", lambda: 3)
+    monkeypatch.setattr(pipeline, "MIN_FRAMES_FOR_PROCESSES", processes_from)
     threads = cv2.getNumThreads()
 
     def slow_square(k):
@@ -433,6 +435,7 @@ def test_frames_detected_on_threads_equal_those_detected_on_one(tmp_path, monkey
     observation CSV, byte for byte."""
     d = _rendered_zphantom(tmp_path)
     csv_of = {}
+    monkeypatch.setattr(pipeline, "MIN_FRAMES_FOR_PROCESSES", 0)  # processes, however few
     for n in (1, 3):
         monkeypatch.setattr(pipeline, "frame_workers", lambda n=n: n)
         work = pipeline.with_observations(d, tmp_path / f"out{n}", quiet=True)
