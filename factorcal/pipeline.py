@@ -92,14 +92,14 @@ def progress_bar(iterable, desc: str, unit: str, show: bool = True, total: int |
 
 
 def frame_workers() -> int:
-    """Workers for per-frame detection (processes on Linux, else threads): the cores this
-    process may use. Two detect 3,000 rendered Z-phantom frames (read and segmented) in
+    """Workers for per-frame detection (processes on Linux, else threads): those of a solve,
+    :func:`factorcal.parallel.workers` (the cores this process may use, or
+    ``FACTORCAL_THREADS``). Two detect 3,000 rendered Z-phantom frames (read and segmented) in
     about 2.6 ms a frame against 5.1 ms on one, on a 2-core machine (threads and processes
     alike: OpenCV and numpy release the GIL in the heavy steps)."""
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # not Linux
-        return max(1, os.cpu_count() or 1)
+    from .parallel import workers
+
+    return workers()
 
 
 #: Work for this process while the first map_frames' children detect (with_observations'

@@ -401,6 +401,15 @@ def test_detection_on_demand_shows_a_bar_on_a_terminal_only(tmp_path, monkeypatc
             assert text == ""
 
 
+def test_frame_workers_follow_factorcal_threads(monkeypatch):
+    """FACTORCAL_THREADS sets the detection's workers as it sets a solve's (README)."""
+    from factorcal import parallel
+
+    for value, n in (("1", 1), ("3", 3)):
+        monkeypatch.setenv("FACTORCAL_THREADS", value)
+        assert pipeline.frame_workers() == parallel.workers() == n
+
+
 @pytest.mark.parametrize("processes_from", [0, 10**9])
 def test_frames_are_mapped_in_order_and_the_first_error_is_raised(monkeypatch, processes_from):
     """map_frames on worker processes (Linux, enough frames) and on threads gives what a loop
