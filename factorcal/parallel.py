@@ -1,18 +1,22 @@
-"""Independent pieces of one solve on the cores this process may use.
+"""Independent pieces of work on the cores this process may use.
 
-A solve's heavy steps split into independent pieces whose numpy, LAPACK and OpenCV calls
-release the GIL: the residual groups of an evaluation (each writes its own rows), the chunks
-of noise blocks of a whitening or of the normal equations (each its own blocks), the closed
-forms of a start. :func:`map_ordered` runs them on a few threads, the caller's included, and
-returns the results in item order. The caller combines them in that order, so a result is
-bit for bit the one-thread result: no sum depends on which thread finished first.
+- :func:`map_ordered`, threads, for a solve's pieces whose numpy, LAPACK and OpenCV calls
+  release the GIL: the noise-block chunks of a whitening, of the normal equations and of the
+  variance components (each its own blocks), the closed forms of a start. The caller combines
+  the results in item order, so a result is bit for bit the one-thread result: no sum depends
+  on which thread finished first. (The residual groups of an evaluation side by side gained
+  nothing: numpy's many small steps there hold the GIL.)
+- :func:`map_children`, forked processes, for per-frame detection while this process does
+  other work, and :func:`map_forked` for work that holds the GIL (matplotlib's drawing).
 
-BLAS stays on one thread meanwhile (``solve.one_blas_thread``): its own threads only add
-overhead on these tall, narrow products. ``FACTORCAL_THREADS=1`` runs everything on the calling
-thread (e.g. to time the one-core path, or where the process shares its cores).
+BLAS stays on one thread in a solve (``solve.one_blas_thread``): its own threads only add
+overhead on these tall, narrow products. ``FACTORCAL_THREADS=1`` runs everything in this
+process, on the calling thread (e.g. to time the one-core path, or where the process shares
+its cores).
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
@@ -131,7 +135,6 @@ def map_children(fn, items, n: int, *, chunk: int = 16, done=None, meanwhile=Non
     raised by this process as a loop would raise it. The children write nothing else and
     leave by ``os._exit`` (no exit handlers, no buffers flushed). Where no process can be
     forked, the items are done here."""
-    import pickle
     import queue
     import struct
 
@@ -145,109 +148,134 @@ def map_children(fn, items, n: int, *, chunk: int = 16, done=None, meanwhile=Non
         fh.write(b"".join(struct.pack("<I", c) for c in range(len(chunks))))
     children, reads = [], []
     inbox: queue.SimpleQueue = queue.SimpleQueue()
-    import cv2
-
-    # OpenCV's worker threads are stopped before the forks and started again after: a child
-    # has none of them, and one that asked for its parent's pool waited for ever (seen after
-    # a solve had run OpenCV's closed forms on threads); the children are the parallel work
-    cv_threads = cv2.getNumThreads()
-    cv2.setNumThreads(1)
 
     def take():  # the next chunk index from the pipe, or None when none is left
         got = os.read(todo_r, 4)
         return struct.unpack("<I", got)[0] if len(got) == 4 else None
 
-    try:
-        for _ in range(n):
-            read_end, write_end = os.pipe()
-            try:
-                pid = os.fork()
-            except OSError:  # no more processes allowed: the children so far (or none) do it
-                os.close(read_end)
-                os.close(write_end)
-                break
-            if pid == 0:  # a child: take chunks until none is left
-                code = 1
+    # OpenCV's worker threads are stopped before the forks and started again after: a child
+    # has none of them, and one that asked for its parent's pool waited for ever (seen after
+    # a solve had run OpenCV's closed forms on threads); the children are the parallel work
+    with opencv_on_one_thread():
+        try:
+            for _ in range(n):
+                read_end, write_end = os.pipe()
                 try:
-                    for r in reads + [read_end]:
-                        os.close(r)
-                    out = os.fdopen(write_end, "wb")
-                    while (c := take()) is not None:
-                        try:
-                            results = [fn(items[k]) for k in chunks[c]]
-                        except BaseException:  # noqa: BLE001 - the parent does it again
-                            results = None  # "failed": the parent stops every child
-                        data = pickle.dumps((c, results), protocol=pickle.HIGHEST_PROTOCOL)
-                        out.write(struct.pack("<Q", len(data)) + data)
-                        out.flush()
-                        if results is None:
-                            break
-                    out.close()
-                    code = 0
-                except BaseException:  # noqa: BLE001 - the parent does these items again
+                    pid = os.fork()
+                except OSError:  # no more processes allowed: the children so far (or none) do it
+                    os.close(read_end)
+                    os.close(write_end)
+                    break
+                if pid == 0:  # a child: take chunks until none is left, then leave
+                    _child(fn, items, chunks, take, reads + [read_end], write_end)
+                os.close(write_end)
+                children.append(pid)
+                reads.append(read_end)
+
+            for fd in reads:  # one reader a child: its messages into the inbox, then None
+                threading.Thread(target=_read_messages, args=(fd, inbox), daemon=True).start()
+            reads = []
+            if meanwhile is not None:
+                try:
+                    meanwhile()
+                except Exception:  # noqa: BLE001 - e.g. an import: the step that needs it raises
                     pass
-                finally:
-                    os._exit(code)
-            os.close(write_end)
-            children.append(pid)
-            reads.append(read_end)
-
-        def reader(fd):  # one per child: its messages into the inbox, then None
-            with os.fdopen(fd, "rb") as fh:
-                while len(head := fh.read(8)) == 8:
-                    inbox.put(pickle.loads(fh.read(struct.unpack("<Q", head)[0])))
-            inbox.put(None)
-
-        for fd in reads:
-            threading.Thread(target=reader, args=(fd,), daemon=True).start()
-        reads = []
-        if meanwhile is not None:
-            try:
-                meanwhile()
-            except Exception:  # noqa: BLE001 - e.g. an import: the step that needs it raises
-                pass
-        out: list = [None] * len(items)
-        got = [False] * len(items)
-        failed = False
-        if here:
-            try:
-                while (c := take()) is not None:
-                    for k in chunks[c]:
-                        out[k], got[k] = fn(items[k]), True
-                    if done is not None:
-                        done(len(chunks[c]))
-            except Exception:  # noqa: BLE001 - raised again below, in item order
-                failed = True
-        os.close(todo_r)
-        todo_r = None
-        open_children = 0 if failed else len(children)
-        while open_children:
-            msg = inbox.get()
-            if msg is None:
-                open_children -= 1
-                continue
-            c, results = msg
-            if results is None:  # a child failed: no more work is handed out
-                break
-            for k, res in zip(chunks[c], results):
-                out[k], got[k] = res, True
-            if done is not None:
-                done(len(results))
-        _stop(children)  # those still running after a failure; the others are reaped
-        children = []
-        for k in range(len(items)):  # what was not delivered, in item order: the first
-            if not got[k]:           # error in item order is raised here
-                out[k] = fn(items[k])
-                if done is not None:
-                    done(1)
-        return out
-    finally:
-        if todo_r is not None:
+            out: list = [None] * len(items)
+            got = [False] * len(items)
+            failed = False
+            if here:
+                try:
+                    while (c := take()) is not None:
+                        for k in chunks[c]:
+                            out[k], got[k] = fn(items[k]), True
+                        if done is not None:
+                            done(len(chunks[c]))
+                except Exception:  # noqa: BLE001 - raised again below, in item order
+                    failed = True
             os.close(todo_r)
-        for fd in reads:
+            todo_r = None
+            open_children = 0 if failed else len(children)
+            while open_children:
+                msg = inbox.get()
+                if msg is None:
+                    open_children -= 1
+                    continue
+                c, results = msg
+                if results is None:  # a child failed: no more work is handed out
+                    break
+                for k, res in zip(chunks[c], results):
+                    out[k], got[k] = res, True
+                if done is not None:
+                    done(len(results))
+            _stop(children)  # those still running after a failure; the others are reaped
+            children = []
+            for k in range(len(items)):  # what was not delivered, in item order: the first
+                if not got[k]:           # error in item order is raised here
+                    out[k] = fn(items[k])
+                    if done is not None:
+                        done(1)
+            return out
+        finally:
+            if todo_r is not None:
+                os.close(todo_r)
+            for fd in reads:
+                os.close(fd)
+            _stop(children)
+
+
+def _child(fn, items, chunks, take, inherited, write_end) -> None:
+    """A forked child of map_children, its whole life: it closes the pipe ends it inherited
+    (``inherited``), takes chunk indices (``take()``) until none is left, and sends each
+    chunk's results pickled, length first, to ``write_end``: ``(chunk, results)``, or ``(chunk,
+    None)`` where fn failed (then it stops). It leaves by ``os._exit``."""
+    import pickle
+    import struct
+
+    code = 1
+    try:
+        for fd in inherited:
             os.close(fd)
-        _stop(children)
-        cv2.setNumThreads(cv_threads)
+        with os.fdopen(write_end, "wb") as out:
+            while (c := take()) is not None:
+                try:
+                    results = [fn(items[k]) for k in chunks[c]]
+                except BaseException:  # noqa: BLE001 - the parent does it again
+                    results = None  # "failed": the parent stops every child
+                data = pickle.dumps((c, results), protocol=pickle.HIGHEST_PROTOCOL)
+                out.write(struct.pack("<Q", len(data)) + data)
+                out.flush()
+                if results is None:
+                    break
+        code = 0
+    except BaseException:  # noqa: BLE001 - the parent does these items again
+        pass
+    finally:
+        os._exit(code)
+
+
+def _read_messages(fd: int, inbox) -> None:
+    """A child's messages (as _child sends them) into ``inbox``, then None at its end."""
+    import pickle
+    import struct
+
+    with os.fdopen(fd, "rb") as fh:
+        while len(head := fh.read(8)) == 8:
+            inbox.put(pickle.loads(fh.read(struct.unpack("<Q", head)[0])))
+    inbox.put(None)
+
+
+@contextlib.contextmanager
+def opencv_on_one_thread():
+    """``with opencv_on_one_thread():`` OpenCV's own thread pool set to one thread, and back
+    after: where frames (or pieces) are already the parallel work, its threads only compete."""
+    import cv2
+
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        yield
+    finally:
+        cv2.setNumThreads(threads)
 
 
 def _stop(pids) -> None:

@@ -140,18 +140,16 @@ def map_frames(fn, items, desc: str, unit: str, show: bool = True) -> list:
             bar.close()
     from concurrent.futures import ThreadPoolExecutor
 
-    import cv2
+    from .parallel import opencv_on_one_thread
 
     if meanwhile is not None:
         meanwhile()
-    cv_threads = cv2.getNumThreads()
-    cv2.setNumThreads(1)
-    pool = ThreadPoolExecutor(n, thread_name_prefix="factorcal-detect")
-    try:
-        return list(progress_bar(pool.map(fn, items), desc, unit, show, total=len(items)))
-    finally:
-        pool.shutdown(wait=True, cancel_futures=True)
-        cv2.setNumThreads(cv_threads)
+    with opencv_on_one_thread():
+        pool = ThreadPoolExecutor(n, thread_name_prefix="factorcal-detect")
+        try:
+            return list(progress_bar(pool.map(fn, items), desc, unit, show, total=len(items)))
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
 
 
 def _csv_text(header: list[str], rows: list) -> str:

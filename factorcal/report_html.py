@@ -486,10 +486,6 @@ class _FigureSlot:
     index: int
 
 
-def _draw(draw) -> bytes:
-    return draw()
-
-
 def write_report(result_dir, validation: dict | None = None, *,
                  name: str | None = None) -> tuple[Path, Path]:
     """Write ``report.html`` and ``report.md`` of ``result_dir/result.yaml``; return the paths.
@@ -802,7 +798,7 @@ def write_report(result_dir, validation: dict | None = None, *,
 
     h.append("</body></html>")
 
-    pngs = map_forked(_draw, [draw for _, _, draw in figures])
+    pngs = map_forked(lambda draw: draw(), [draw for _, _, draw in figures])
     for k, line in enumerate(h):
         if isinstance(line, _FigureSlot):
             _, caption, _ = figures[line.index]
