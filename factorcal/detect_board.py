@@ -56,8 +56,11 @@ def image_files(images_dir) -> list[Path]:
 
 
 def read_grey(path: Path) -> np.ndarray:
-    """One image as 8-bit grey, or InputError naming the file."""
-    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    """One image as 8-bit grey (as OpenCV reads it: :func:`factorcal.png.read_grey`), or
+    InputError naming the file."""
+    from .png import read_grey as read
+
+    img = read(path)
     if img is None:
         raise InputError(str(path), "image", "an image file OpenCV can read",
                          Shown("a file that is not an image"))

@@ -700,12 +700,14 @@ def detect_folder(images_dir, kind: str, quiet: bool = False, params: dict | Non
 
     if kind not in DETECTORS:
         raise ValueError(f"kind must be one of {sorted(DETECTORS)}, got {kind!r}")
+    from .png import read_grey
+
     det_fn = DETECTORS[kind]
     frames = _frames(Path(images_dir))
 
     def one(frame):  # (detection, seconds reading, seconds segmenting)
         t0 = time.perf_counter()
-        img = cv2.imread(str(frame[1]), cv2.IMREAD_GRAYSCALE)
+        img = read_grey(frame[1])
         t1 = time.perf_counter()
         if img is None:
             raise InputError(str(frame[1]), "image", "a PNG image OpenCV can read",

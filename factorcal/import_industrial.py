@@ -66,6 +66,7 @@ from .errors import Finding, InputError, Shown
 from .files import OutputFolder, atomic_dir
 from .initialize import _mean_pose  # SciPy's rotation mean and the translation mean
 from .lie import compose, inverse, se3_log, so3_log
+from .png import read_grey
 
 #: Robot pose noise written with the dataset (mm, deg): the arm's absolute pose accuracy, not its
 #: repeatability. The hand-eye loop sees the error of the kinematic model over the workspace.
@@ -291,7 +292,7 @@ def detect_corners(src: Source, quiet: bool = True):
     rows, skipped, size = [], [], None
     for t, rel in tqdm(list(zip(src.t, src.image_files)), desc="detect", unit="image",
                        disable=quiet, leave=False):
-        grey = cv2.imread(str(src.root / rel), cv2.IMREAD_GRAYSCALE)
+        grey = read_grey(src.root / rel)
         if grey is None:
             raise InputError(str(src.root / rel), "image", "an image file OpenCV can read",
                              Shown("missing or not an image"))
