@@ -34,6 +34,10 @@ HARMLESS_CHUNKS = frozenset({b"tEXt", b"zTXt", b"iTXt", b"tIME", b"pHYs"})
 
 FILTER_NONE, FILTER_SUB, FILTER_UP = 0, 1, 2
 
+#: A deflate stream inflates at most about 1032-fold: an image header that claims more than
+#: this of its stream is not believed (no buffer of that size is made).
+MAX_INFLATE_RATIO = 1032
+
 _SCRATCH = threading.local()  # each thread's buffers, reused from frame to frame: fresh
 #   ones for the file, the joined stream and the inflated rows (each 200-300 kB) cost their
 #   page faults on every frame (1.3 million faults, 3 s of system time in 3,000 frames)
@@ -87,6 +91,8 @@ def decode_grey(data) -> np.ndarray | None:
             width and height) or not idat:
         return None
     size = height * (width + 1)  # a filter byte and the row
+    if size > MAX_INFLATE_RATIO * sum(len(c) for c in idat):
+        return None  # more than a deflate stream can hold (a header to be judged by OpenCV)
     if len(idat) == 1:
         stream = idat[0]
     else:  # the chunks' data joined, in a reused buffer

@@ -180,7 +180,8 @@ def test_harmless_chunks_keep_the_fast_path_and_others_go_to_opencv():
 def test_broken_files_are_opencvs_to_judge():
     """A chunk whose CRC does not match, a stream whose checksum does not (CRC recomputed), a
     truncated file, a stream holding more than the image or less, no IEND, chunks before
-    IHDR, an empty or missing file, a folder, a JPEG: not decoded here; read_grey then gives
+    IHDR, a header claiming more pixels than its stream can hold, an empty file, a JPEG: not
+    decoded here; read_grey then gives
     exactly what OpenCV gives (None or its pixels)."""
     rng = np.random.default_rng(4)
     img = _image(rng, 8, 12)
@@ -193,9 +194,12 @@ def test_broken_files_are_opencvs_to_judge():
     longer = zlib.compress(_filtered(img, [1] * 8) + b"\x01" + b"\0" * 12)
     shorter = zlib.compress(_filtered(img, [1] * 8)[:-13])
     idat_at = good.index(b"IDAT") - 4
+    huge = bytearray(good)  # a header claiming 2^31 x 2^31 pixels: no 4 EiB buffer is made
+    huge[16:24] = struct.pack(">II", 2 ** 31 - 1, 2 ** 31 - 1)
+    huge[29:33] = struct.pack(">I", zlib.crc32(bytes(huge[12:29])))
     cases = [bytes(flipped), encode(img, [1] * 8, stream=bytes(stream)), good[:-20],
              encode(img, [1] * 8, stream=longer), encode(img, [1] * 8, stream=shorter),
-             good[:-12], SIGNATURE + good[idat_at:], b"", b"not an image at all"]
+             good[:-12], SIGNATURE + good[idat_at:], bytes(huge), b"", b"not an image at all"]
     ok, jpeg = cv2.imencode(".jpg", img)
     cases.append(jpeg.tobytes())
     for data in cases:
