@@ -406,11 +406,13 @@ def held_out_title(name: str) -> str:
     return name if name.startswith("held-out") else f"held-out: {name}"
 
 
-def validation_tables(validation: dict) -> tuple[list[str], list[str], list[tuple[str, str, bytes]]]:
+def validation_tables(validation: dict, lazy: bool = False
+                      ) -> tuple[list[str], list[str], list[tuple[str, str, object]]]:
     """HTML lines, Markdown lines and figures (file name, caption, png) of a validation dict
     ``{"metrics": {name: {"value": float, "unit": str, "per_sample": [float] (optional)}},
     "dataset": str (optional), "source": str (optional), ...}``: one table of every metric
-    and a histogram of each metric that has per-sample values."""
+    and a histogram of each metric that has per-sample values. ``lazy``: each figure's
+    ``draw() -> png`` in place of its bytes (write_report draws them side by side)."""
     metrics = validation.get("metrics") or {}
     h = [f"<p>Held-out dataset: <code>{_esc(validation.get('dataset', '?'))}</code>"
          f" <span class='muted'>({_esc(validation.get('source', ''))})</span></p>"]
@@ -436,8 +438,9 @@ def validation_tables(validation: dict) -> tuple[list[str], list[str], list[tupl
                  + "</tr>")
         m.append("| " + " | ".join(str(c) for c in cells) + " |")
         if per.size:
+            draw = functools.partial(fig_metric, name, e.get("unit", ""), val, per)
             figs.append((f"report_validation_{_slug(name)}.png", held_out_title(name),
-                         fig_metric(name, e.get("unit", ""), val, per)))
+                         draw if lazy else draw()))
     h.append("</table>")
     m.append("")
     return h, m, figs
@@ -790,11 +793,11 @@ def write_report(result_dir, validation: dict | None = None, *,
     if validation:
         h.append("<h2 id='validation-section'>Held-out validation</h2>")
         m.append("## Held-out validation\n")
-        vh, vm, vfigs = validation_tables(validation)
+        vh, vm, vfigs = validation_tables(validation, lazy=True)
         h.extend(vh)
         m.extend(vm)
-        for fname, caption, png in vfigs:
-            add_fig(fname, caption, functools.partial(bytes, png))
+        for fname, caption, draw in vfigs:
+            add_fig(fname, caption, draw)
 
     h.append("</body></html>")
 

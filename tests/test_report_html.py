@@ -558,6 +558,10 @@ def test_validation_section_renders_any_metrics_dict(tmp_path):
     assert "| PRE | 1.2 | mm | 50 |" in "\n".join(m)
     assert [f[0] for f in figs] == ["report_validation_PRE.png"]
     assert figs[0][2][:8] == PNG_SIGNATURE
+    # drawn later (as write_report draws them, side by side): the same tables, the same bytes
+    h_lazy, m_lazy, lazy = validation_tables(v, lazy=True)
+    assert (h_lazy, m_lazy) == (h, m) and [f[:2] for f in lazy] == [f[:2] for f in figs]
+    assert lazy[0][2]() == figs[0][2]
 
 
 def test_report_validate_from_the_command_line(held_out):
