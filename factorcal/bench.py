@@ -862,6 +862,30 @@ def detection_speed(workdir: Path) -> list[dict]:
     return rows
 
 
+def decode_speed(workdir: Path) -> list[dict]:
+    """Reading a 640x480 PNG frame (ms/frame, one core, CPU time): factorcal.png (what the
+    image pipelines read with) against OpenCV's imread, on the Z frames detection_speed
+    rendered (OpenCV's imwrite at its defaults: every row Sub-filtered)."""
+    import cv2
+
+    from .png import read_grey
+
+    files = sorted((Path(workdir) / "zph_render" / "images").glob("*.png"))
+    if not files:
+        return []
+    return [_time_frames("factorcal.png.read_grey", files, read_grey),
+            _time_frames("cv2.imread", files,
+                         lambda f: cv2.imread(str(f), cv2.IMREAD_GRAYSCALE))]
+
+
+def decode_table(rows) -> list[str]:
+    lines = ["## Speed: reading a rendered 640x480 PNG frame (ms/frame, one core, CPU time, "
+             f"best of {DETECTION_PASSES} passes)", "", "| reader | frames | ms/frame |",
+             "|---|---|---|"]
+    lines += [f"| {r['phantom']} | {r['frames']} | {r['ms_per_frame']:.2f} |" for r in rows]
+    return lines
+
+
 #: detect_wires settings for the renderer's B-mode frames (finer blur and closing than PLUS's)
 BMODE_WIRE_PARAMS = {"blur_sigma": 1.0, "close_radius": 1, "wire_order": "left_to_right"}
 
@@ -889,7 +913,7 @@ def _time_frames(name, images, fn) -> dict:
     finally:
         cv2.setNumThreads(threads)
     return {"phantom": name, "frames": len(images), "found": found,
-            "ms_per_frame": float(best * 1e3), "shape": list(images[0].shape)}
+            "ms_per_frame": float(best * 1e3), "shape": list(np.shape(images[0]))}
 
 
 def detection_table(rows) -> list[str]:
@@ -1148,6 +1172,8 @@ def run_bench(quick: bool = False, out_dir: Path | None = None, rigs=None, seeds
             say("\n".join(plus_block_tables(report["plus_blocks"])) + "\n", flush=True)
         report["detection"] = detection_speed(tmp)
         say("\n".join(detection_table(report["detection"])) + "\n", flush=True)
+        report["png_decode"] = decode_speed(tmp)
+        say("\n".join(decode_table(report["png_decode"])) + "\n", flush=True)
         report["scaling"] = scaling(frames, 1 if quick else 3, tmp)
         report["cold_start"] = cold_start(tmp, frames[-1] if quick else 3000)
         say("\n".join(scaling_table(report["scaling"]) + [""] + cold_table(
