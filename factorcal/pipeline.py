@@ -19,6 +19,7 @@ centres for ``point`` targets, say) is one more entry, e.g. ``DETECTORS["point"]
 
 from __future__ import annotations
 
+import contextvars
 import csv
 import io
 import os
@@ -103,8 +104,19 @@ def frame_workers() -> int:
 
 
 #: Work for this process while the first map_frames' children detect (with_observations'
-#: ``meanwhile``): taken by that call, run once.
-_MEANWHILE: list = []
+#: ``meanwhile``): a list of at most one callable, taken by that call and run once. A context
+#: variable, so that it belongs to the with_observations call (and thread) that set it.
+_MEANWHILE: contextvars.ContextVar = contextvars.ContextVar("factorcal_meanwhile", default=None)
+
+
+def _run_meanwhile(work) -> None:
+    """``work()`` unless None; its errors are left to the step that needs it (an import that
+    fails here fails again there, with its own message), as map_children leaves them."""
+    if work is not None:
+        try:
+            work()
+        except Exception:  # noqa: BLE001
+            pass
 
 #: map_frames forks worker processes from this many frames on, else it runs threads: forking
 #: and the children's first frames cost 50-70 ms (the bench's 50- and 80-frame rendered twins:
@@ -125,10 +137,10 @@ def map_frames(fn, items, desc: str, unit: str, show: bool = True) -> list:
     the ``meanwhile`` work."""
     items = list(items)
     n = min(frame_workers(), len(items))
-    meanwhile = _MEANWHILE.pop() if _MEANWHILE else None
+    pending = _MEANWHILE.get()
+    meanwhile = pending.pop() if pending else None
     if n <= 1:
-        if meanwhile is not None:
-            meanwhile()
+        _run_meanwhile(meanwhile)
         return [fn(x) for x in progress_bar(items, desc, unit, show)]
     if sys.platform.startswith("linux") and len(items) >= MIN_FRAMES_FOR_PROCESSES:
         from .parallel import map_children
@@ -142,8 +154,7 @@ def map_frames(fn, items, desc: str, unit: str, show: bool = True) -> list:
 
     from .parallel import opencv_on_one_thread
 
-    if meanwhile is not None:
-        meanwhile()
+    _run_meanwhile(meanwhile)
     with opencv_on_one_thread():
         pool = ThreadPoolExecutor(n, thread_name_prefix="factorcal-detect")
         try:
@@ -367,7 +378,7 @@ def with_observations(dataset, out, *, quiet: bool = False, log=print, loaded: b
         raise InputError(str(out), "--out", "an output folder other than the dataset's parent",
                          Finding("it would overwrite the dataset's own copy"))
     made_out = not Path(out).exists()  # a failed detection leaves no empty --out behind
-    _MEANWHILE[:] = [meanwhile] if meanwhile is not None else []
+    scope = _MEANWHILE.set([meanwhile] if meanwhile is not None else [])
     try:
         ds = _detect_into(dataset, doc, pending, images_src, work, quiet, log)
         return ds if loaded else ds.path
@@ -376,7 +387,7 @@ def with_observations(dataset, out, *, quiet: bool = False, log=print, loaded: b
             Path(out).rmdir()
         raise
     finally:
-        _MEANWHILE.clear()
+        _MEANWHILE.reset(scope)
 
 
 def _detect_into(dataset: Path, doc: dict, pending: list, images_src: Path, work: Path,

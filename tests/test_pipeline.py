@@ -6,6 +6,7 @@ output folder, and the input dataset is left byte for byte as it was."""
 from __future__ import annotations
 
 import io
+import os
 import shutil
 import subprocess
 import sys
@@ -450,3 +451,34 @@ def test_frames_detected_on_threads_equal_those_detected_on_one(tmp_path, monkey
         work = pipeline.with_observations(d, tmp_path / f"out{n}", quiet=True)
         csv_of[n] = (work / "us_wires.csv").read_bytes()
     assert csv_of[1] == csv_of[3] and csv_of[1].count(b"\n") > 100
+
+
+def test_meanwhile_runs_once_here_while_the_frames_are_detected(tmp_path, monkeypatch):
+    """with_observations' ``meanwhile`` (calibrate's imports of the later steps) runs once, in
+    this process, whether the frames go to worker processes or to threads; an error in it does
+    not stop the detection (the step that needs the import raises it); nothing to detect, or
+    a map_frames after the call, does not run it."""
+    from factorcal.datasets.bmode import render_observations
+
+    d = simulate("crosswire_tracked", tmp_path / "cw", seed=1, n=4)
+    render_observations(d, quiet=True, shape=(440, 560))
+    (d / "us_points.csv").unlink()
+    monkeypatch.setattr(pipeline, "frame_workers", lambda: 2)
+    ran = []
+    for processes_from in (0, 10**9):  # worker processes, threads
+        monkeypatch.setattr(pipeline, "MIN_FRAMES_FOR_PROCESSES", processes_from)
+        pipeline.with_observations(d, tmp_path / f"out{processes_from}", quiet=True,
+                                   meanwhile=lambda: ran.append(os.getpid()))
+    assert ran == [os.getpid()] * 2
+    assert pipeline.map_frames(lambda k: k, range(3), "t", "item", False) == [0, 1, 2]
+    assert len(ran) == 2
+
+    def fails():
+        raise ImportError("not installed")
+
+    work = pipeline.with_observations(d, tmp_path / "out_fails", quiet=True, meanwhile=fails)
+    assert (work / "us_points.csv").read_bytes() == \
+        (tmp_path / "out0" / "dataset" / "us_points.csv").read_bytes()
+    assert pipeline.with_observations(work, tmp_path / "out_none", quiet=True,
+                                      meanwhile=lambda: ran.append("again")) == work
+    assert len(ran) == 2
