@@ -55,10 +55,11 @@ def _buffer(name: str, size: int) -> np.ndarray:
 
 
 def decode_grey(data) -> np.ndarray | None:
-    """The (H, W) uint8 pixels of PNG bytes (any buffer) that are an 8-bit greyscale, non-interlaced image
-    whose rows are filtered with None, Sub or Up and whose chunks are IHDR, IDAT, IEND and
-    :data:`HARMLESS_CHUNKS`, every chunk's CRC and the stream's Adler-32 checked; None for
-    any other bytes (:func:`read_grey` then asks OpenCV)."""
+    """The (H, W) uint8 pixels (a new C-contiguous array) of PNG bytes (any buffer) that are
+    an 8-bit greyscale, non-interlaced image whose rows are filtered with None, Sub or Up and
+    whose chunks are IHDR, IDAT, IEND and :data:`HARMLESS_CHUNKS`, every chunk's CRC and the
+    stream's Adler-32 checked; None for any other bytes (:func:`read_grey` then asks
+    OpenCV)."""
     if data[:8] != SIGNATURE:
         return None
     view = memoryview(data)

@@ -93,6 +93,7 @@ def test_opencv_written_frames_are_read_as_opencv_reads_them(tmp_path, level):
         want = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
         got = read_grey(path)
         assert got.dtype == np.uint8 and got.shape == want.shape and np.array_equal(got, want)
+        assert got.flags.c_contiguous and got.flags.writeable
         fast = decode_grey(path.read_bytes())
         assert fast is None or np.array_equal(fast, want)
         if level is None:
@@ -129,7 +130,7 @@ def test_each_row_filter(filters):
     assert np.array_equal(opencv(data), img)  # this file's encoder writes valid PNGs
     fast = decode_grey(data)
     if max(rows) <= 2:
-        assert fast is not None and np.array_equal(fast, img)
+        assert fast is not None and np.array_equal(fast, img) and fast.flags.c_contiguous
     else:
         assert fast is None
     assert np.array_equal(read_grey_bytes(data), img)
