@@ -20,6 +20,7 @@ import cv2
 import numpy as np
 import yaml
 
+from . import png
 from .errors import Finding, InputError, Shown
 from .files import atomic_dir
 
@@ -58,9 +59,7 @@ def image_files(images_dir) -> list[Path]:
 def read_grey(path: Path) -> np.ndarray:
     """One image as 8-bit grey (as OpenCV reads it: :func:`factorcal.png.read_grey`), or
     InputError naming the file."""
-    from .png import read_grey as read
-
-    img = read(path)
+    img = png.read_grey(path)
     if img is None:
         raise InputError(str(path), "image", "an image file OpenCV can read",
                          Shown("a file that is not an image"))

@@ -52,6 +52,7 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
+from . import png
 from .errors import InputError, Shown
 from .files import write_atomic
 
@@ -700,14 +701,12 @@ def detect_folder(images_dir, kind: str, quiet: bool = False, params: dict | Non
 
     if kind not in DETECTORS:
         raise ValueError(f"kind must be one of {sorted(DETECTORS)}, got {kind!r}")
-    from .png import read_grey
-
     det_fn = DETECTORS[kind]
     frames = _frames(Path(images_dir))
 
     def one(frame):  # (detection, seconds reading, seconds segmenting)
         t0 = time.perf_counter()
-        img = read_grey(frame[1])
+        img = png.read_grey(frame[1])
         t1 = time.perf_counter()
         if img is None:
             raise InputError(str(frame[1]), "image", "a PNG image OpenCV can read",

@@ -118,6 +118,7 @@ def _run_meanwhile(work) -> None:
         except Exception:  # noqa: BLE001
             pass
 
+
 #: map_frames forks worker processes from this many frames on, else it runs threads: forking
 #: and the children's first frames cost 50-70 ms (the bench's 50- and 80-frame rendered twins:
 #: 2.3 -> 3.2 ms a frame on processes), which 190 PLUS frames already repay (1.8 -> 1.3).
