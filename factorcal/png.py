@@ -63,7 +63,7 @@ def decode_grey(data) -> np.ndarray | None:
     if data[:8] != SIGNATURE:
         return None
     view = memoryview(data)
-    pos, header, idat = 8, None, []
+    pos, header, idat, previous = 8, None, [], None
     while True:
         if pos + 12 > len(data):
             return None  # no IEND
@@ -81,11 +81,14 @@ def decode_grey(data) -> np.ndarray | None:
         elif header is None:
             return None  # IHDR comes first
         elif kind == b"IDAT":
+            if idat and previous != b"IDAT":
+                return None  # the IDATs must be consecutive (libpng refuses others)
             idat.append(body)
         elif kind == b"IEND":
             break
         elif kind not in HARMLESS_CHUNKS:
             return None
+        previous = kind
         pos = end + 4
     width, height, depth, colour, compression, filtering, interlace = header
     if (depth, colour, compression, filtering, interlace) != (8, 0, 0, 0, 0) or not (

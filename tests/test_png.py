@@ -176,6 +176,13 @@ def test_harmless_chunks_keep_the_fast_path_and_others_go_to_opencv():
         assert ok and decode_grey(buf.tobytes()) is None
         assert np.array_equal(read_grey_bytes(buf.tobytes()), opencv(buf.tobytes()))
     assert decode_grey(encode(img, [1] * 6, interlace=1)) is None
+    # a text chunk between two IDATs: not a valid PNG (libpng's judgement, not ours)
+    data = encode(img, [1] * 6, split=20)
+    second = data.index(b"IDAT", data.index(b"IDAT") + 4) - 4
+    split_by_text = data[:second] + _chunk(*text) + data[second:]
+    assert decode_grey(split_by_text) is None
+    got, want = read_grey_bytes(split_by_text), opencv(split_by_text)
+    assert (got is None and want is None) or np.array_equal(got, want)
 
 
 def test_broken_files_are_opencvs_to_judge():
