@@ -34,6 +34,10 @@ HARMLESS_CHUNKS = frozenset({b"tEXt", b"zTXt", b"iTXt", b"tIME", b"pHYs"})
 
 FILTER_NONE, FILTER_SUB, FILTER_UP = 0, 1, 2
 
+#: Larger images are OpenCV's to judge (libpng's default limit of a side, OpenCV's of the
+#: pixels, which an environment variable may raise).
+MAX_SIDE, MAX_PIXELS = 1_000_000, 1 << 30
+
 #: A deflate stream inflates at most about 1032-fold: an image header that claims more than
 #: this of its stream is not believed (no buffer of that size is made).
 MAX_INFLATE_RATIO = 1032
@@ -92,7 +96,8 @@ def decode_grey(data) -> np.ndarray | None:
         pos = end + 4
     width, height, depth, colour, compression, filtering, interlace = header
     if (depth, colour, compression, filtering, interlace) != (8, 0, 0, 0, 0) or not (
-            width and height) or not idat:
+            0 < width <= MAX_SIDE and 0 < height <= MAX_SIDE) or width * height > MAX_PIXELS \
+            or not idat:
         return None
     size = height * (width + 1)  # a filter byte and the row
     if size > MAX_INFLATE_RATIO * sum(len(c) for c in idat):

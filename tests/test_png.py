@@ -217,6 +217,11 @@ def test_broken_files_are_opencvs_to_judge():
         got = read_grey_bytes(data)
         assert (got is None and want is None) or np.array_equal(got, want)
     assert decode_grey(jpeg.tobytes()) is None
+    # a side longer than libpng's default limit: OpenCV's (libpng's) to judge
+    wide = encode(np.zeros((1, 1_000_001), np.uint8), [0])
+    assert decode_grey(wide) is None and decode_grey(encode(img, [0] * 8)) is not None
+    got, want = read_grey_bytes(wide), opencv(wide)
+    assert (got is None and want is None) or np.array_equal(got, want)
 
 
 def test_missing_file_and_folder_read_as_opencv_reads_them(tmp_path):
