@@ -658,10 +658,10 @@ def to_ros2(res: Result, transform: str | None = None, *,
 
 def urdf_rpy(R) -> np.ndarray:
     """URDF's rpy of a rotation: fixed-axis roll (x), pitch (y), yaw (z), R = Rz Ry Rx."""
+    from scipy.spatial.transform import Rotation  # at first use: dataset.quat_wxyz_to_matrix
+
     with warnings.catch_warnings():  # gimbal lock still gives a valid triple
         warnings.simplefilter("ignore", UserWarning)
-        from scipy.spatial.transform import Rotation
-
         return Rotation.from_matrix(R).as_euler("xyz")
 
 

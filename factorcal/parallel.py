@@ -175,11 +175,7 @@ def map_children(fn, items, n: int, *, chunk: int = 16, done=None, meanwhile=Non
             for fd in reads:  # one reader a child: its messages into the inbox, then None
                 threading.Thread(target=_read_messages, args=(fd, inbox), daemon=True).start()
             reads = []
-            if meanwhile is not None:
-                try:
-                    meanwhile()
-                except Exception:  # noqa: BLE001 - e.g. an import: the step that needs it raises
-                    pass
+            run_meanwhile(meanwhile)
             out: list = [None] * len(items)
             got = [False] * len(items)
             failed = False
@@ -221,6 +217,17 @@ def map_children(fn, items, n: int, *, chunk: int = 16, done=None, meanwhile=Non
             for fd in reads:
                 os.close(fd)
             _stop(children)
+
+
+def run_meanwhile(work) -> None:
+    """``work()`` unless None (``meanwhile`` work beside the parallel work); its errors are
+    left to the step that needs it (an import that fails here fails again there, with its own
+    message)."""
+    if work is not None:
+        try:
+            work()
+        except Exception:  # noqa: BLE001
+            pass
 
 
 def _child(fn, items, chunks, take, inherited, write_end) -> None:

@@ -109,16 +109,6 @@ def frame_workers() -> int:
 _MEANWHILE: contextvars.ContextVar = contextvars.ContextVar("factorcal_meanwhile", default=None)
 
 
-def _run_meanwhile(work) -> None:
-    """``work()`` unless None; its errors are left to the step that needs it (an import that
-    fails here fails again there, with its own message), as map_children leaves them."""
-    if work is not None:
-        try:
-            work()
-        except Exception:  # noqa: BLE001
-            pass
-
-
 #: map_frames forks worker processes from this many frames on, else it runs threads: forking
 #: and the children's first frames cost 50-70 ms (the bench's 50- and 80-frame rendered twins:
 #: 2.3 -> 3.2 ms a frame on processes), which 190 PLUS frames already repay (1.8 -> 1.3).
@@ -141,7 +131,9 @@ def map_frames(fn, items, desc: str, unit: str, show: bool = True) -> list:
     pending = _MEANWHILE.get()
     meanwhile = pending.pop() if pending else None
     if n <= 1:
-        _run_meanwhile(meanwhile)
+        from .parallel import run_meanwhile
+
+        run_meanwhile(meanwhile)
         return [fn(x) for x in progress_bar(items, desc, unit, show)]
     if sys.platform.startswith("linux") and len(items) >= MIN_FRAMES_FOR_PROCESSES:
         from .parallel import map_children
@@ -153,9 +145,9 @@ def map_frames(fn, items, desc: str, unit: str, show: bool = True) -> list:
             bar.close()
     from concurrent.futures import ThreadPoolExecutor
 
-    from .parallel import opencv_on_one_thread
+    from .parallel import opencv_on_one_thread, run_meanwhile
 
-    _run_meanwhile(meanwhile)
+    run_meanwhile(meanwhile)
     with opencv_on_one_thread():
         pool = ThreadPoolExecutor(n, thread_name_prefix="factorcal-detect")
         try:
@@ -359,9 +351,9 @@ def with_observations(dataset, out, *, quiet: bool = False, log=print, loaded: b
     copy ``out/dataset`` with the detected CSVs (written all-or-nothing; the input dataset is
     left as it is). ``log`` gets one line per detected observation unless ``quiet``. Returns
     its folder, or with ``loaded`` the dataset loaded (the working copy's check load itself,
-    not a second one). ``meanwhile()``: work for this process while the first detector's
-    frames are detected by child processes (map_frames), e.g. the next steps' imports; not
-    run when nothing is detected that way."""
+    not a second one). ``meanwhile()``: work for this process, run once by the first
+    detector's map_frames (while child processes detect its frames, or before its threads
+    do), e.g. the next steps' imports; not run when nothing needs detecting."""
     from .dataset import dataset_dir, load_dataset
 
     dataset = dataset_dir(dataset)  # the folder, or its dataset.yaml; any other file refused

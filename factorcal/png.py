@@ -100,12 +100,13 @@ def decode_grey(data) -> np.ndarray | None:
             or not idat:
         return None
     size = height * (width + 1)  # a filter byte and the row
-    if size > MAX_INFLATE_RATIO * sum(len(c) for c in idat):
+    stream_size = sum(len(c) for c in idat)
+    if size > MAX_INFLATE_RATIO * stream_size:
         return None  # more than a deflate stream can hold (a header to be judged by OpenCV)
     if len(idat) == 1:
         stream = idat[0]
     else:  # the chunks' data joined, in a reused buffer
-        stream = _buffer("stream", sum(len(c) for c in idat))
+        stream = _buffer("stream", stream_size)
         at = 0
         for c in idat:
             stream[at:at + len(c)] = np.frombuffer(c, np.uint8)
