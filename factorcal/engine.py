@@ -64,7 +64,7 @@ from functools import cached_property
 
 import numpy as np
 
-from factorcal.factors import REGISTRY, ROW_DIM, pose_loop
+from factorcal.factors import REGISTRY, ROW_DIM, _kernels, pose_loop
 from factorcal.factors._geometry import left_jacobian, transform
 
 from .errors import Finding, InputError
@@ -771,22 +771,31 @@ class Problem:
                 Rr, tr = np.broadcast_to(R, (grp.n, 3, 3)), np.broadcast_to(t, (grp.n, 3))
             else:
                 Rr, tr = (R, t) if grp.per_time_rows == 1 else (R[grp.uidx], t[grp.uidx])
-            res, J_left, ok = pose_loop.measure_pose(Rr, tr, want_jac)
+            measure = (pose_loop.measure_pose_compiled if _kernels.use_for(grp.size)
+                       else pose_loop.measure_pose)
+            res, J_left, ok = measure(Rr, tr, want_jac)
         else:
             mod = REGISTRY[grp.kind]
             data = grp.data if moved is None else {**grp.data, **moved}
-            q = {name: grp.moved(R, t, data[name]) for name in mod.TARGET_POINTS}
-            params = {}
-            for role, (name, known) in grp.data["parameters"].items():
-                value = values[name] if known is None else known
-                if role in mod.POINT_PARAMETERS:
-                    q[role] = grp.moved(R, t, np.broadcast_to(value, (grp.n, 3)))
-                    if want_params and name in self.variables:
-                        point_jac[role] = name
-                else:
-                    params[role] = value
-            res, J_q, J_par, ok = mod.measure(q, data, params, want_jac)
-            J_left = left_jacobian(q, J_q) if want_jac else None
+            if (hasattr(mod, "measure_chain") and not mod.POINT_PARAMETERS
+                    and _kernels.use_for(grp.size)):
+                # the factor's compiled kernel: chain, residual and left Jacobian in one pass
+                params = {role: values[name] if known is None else known
+                          for role, (name, known) in grp.data["parameters"].items()}
+                res, J_left, J_par, ok = mod.measure_chain(R, t, grp.uidx, data, params, want_jac)
+            else:
+                q = {name: grp.moved(R, t, data[name]) for name in mod.TARGET_POINTS}
+                params = {}
+                for role, (name, known) in grp.data["parameters"].items():
+                    value = values[name] if known is None else known
+                    if role in mod.POINT_PARAMETERS:
+                        q[role] = grp.moved(R, t, np.broadcast_to(value, (grp.n, 3)))
+                        if want_params and name in self.variables:
+                            point_jac[role] = name
+                    else:
+                        params[role] = value
+                res, J_q, J_par, ok = mod.measure(q, data, params, want_jac)
+                J_left = left_jacobian(q, J_q) if want_jac else None
         r[sl] = res.reshape(-1)
         valid[sl] = np.repeat(ok, m)
         if not want_jac:

@@ -7,6 +7,12 @@ kind-specific piece from there, so a new phantom is a new module here and a data
 
 Point factors (``TARGET_POINTS`` / ``POINT_PARAMETERS``) measure a function of target points moved
 into the sensor frame (``factors._geometry``); the pose loop measures a whole cycle.
+
+A factor may also give a compiled kernel of its rows (``factors._kernels``: numba, used for groups
+of at least ``MIN_RESIDUALS`` residuals): ``measure_chain`` for a point factor without point
+parameters (us_wire: the chain's pose per time, the residual and the left Jacobian in one pass),
+``measure_pose_compiled`` for the pose loop. The numpy formulas stay the reference they are tested
+against (tests/test_kernels.py).
 """
 
 from factorcal.factors import camera_corner, point_pair, pose_loop, us_point, us_sphere, us_wire

@@ -45,7 +45,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from factorcal.factors import _geometry, _gtsam
+from factorcal.factors import _geometry, _gtsam, _kernels
 from factorcal.factors._noise import pixel_sigmas
 
 KIND = "us_wire"
@@ -137,6 +137,102 @@ def measure(q: dict, data: dict, params: dict, want_jacobian: bool = True):
         for J in (J_a, J_b, J_spacing):
             J[~valid] = 0.0
     return r, {"a": J_a, "b": J_b}, {"spacing": J_spacing}, valid
+
+
+# --- the compiled kernel: chain pose -> residual and left Jacobian in one pass ---------------
+
+def _rows(R, t, time_of_row, a, b, uv, s_u, s_v, usable, want_jacobian, r, J_left, J_spacing,
+          valid):  # pragma: no cover - compiled by numba; ``_rows.py`` runs it as Python
+    """Every row i of ``measure`` after the chain ``(R, t)[time_of_row[i]]`` moved its wire
+    points ``a, b`` (n, 3, target frame) into the image frame: writes r (n, 2) px, J_left
+    (n, 2, 6) (``factors._geometry.left_jacobian`` of J_a, J_b), J_spacing (n, 2, 2) and
+    valid (n,). The same operations in the same order as ``measure``; ``usable``: the spacing
+    passed ``usable_spacing``."""
+    inv_u = 1.0 / s_u
+    inv_v = 1.0 / s_v
+    for i in range(a.shape[0]):
+        k = time_of_row[i]
+        ax = R[k, 0, 0] * a[i, 0] + R[k, 0, 1] * a[i, 1] + R[k, 0, 2] * a[i, 2] + t[k, 0]
+        ay = R[k, 1, 0] * a[i, 0] + R[k, 1, 1] * a[i, 1] + R[k, 1, 2] * a[i, 2] + t[k, 1]
+        az = R[k, 2, 0] * a[i, 0] + R[k, 2, 1] * a[i, 1] + R[k, 2, 2] * a[i, 2] + t[k, 2]
+        bx = R[k, 0, 0] * b[i, 0] + R[k, 0, 1] * b[i, 1] + R[k, 0, 2] * b[i, 2] + t[k, 0]
+        by = R[k, 1, 0] * b[i, 0] + R[k, 1, 1] * b[i, 1] + R[k, 1, 2] * b[i, 2] + t[k, 1]
+        bz = R[k, 2, 0] * b[i, 0] + R[k, 2, 1] * b[i, 1] + R[k, 2, 2] * b[i, 2] + t[k, 2]
+        u = uv[i, 0]
+        v = uv[i, 1]
+        ok = usable and np.isfinite(ax + ay + az + bx + by + bz + u + v)
+        dx, dy, dz_img = bx - ax, by - ay, bz - az
+        dz = az - bz
+        if ok:
+            length = np.sqrt(dx * dx + dy * dy + dz_img * dz_img)
+            ok = abs(dz) >= WIRE_PARALLEL_SIN_MIN * length and length > 0.0
+        valid[i] = ok
+        if not ok:
+            r[i, 0] = DEGENERATE_RESIDUAL[0]
+            r[i, 1] = DEGENERATE_RESIDUAL[1]
+            if want_jacobian:
+                for row in range(RESIDUAL_DIM):
+                    for c in range(6):
+                        J_left[i, row, c] = 0.0
+                    J_spacing[i, row, 0] = 0.0
+                    J_spacing[i, row, 1] = 0.0
+            continue
+        lam = az / dz
+        cut_x = ax + lam * dx
+        cut_y = ay + lam * dy
+        r[i, 0] = cut_x * inv_u - u
+        r[i, 1] = cut_y * inv_v - v
+        if not want_jacobian:
+            continue
+        ga = -bz / dz**2
+        gb = az / dz**2
+        for row in range(RESIDUAL_DIM):
+            s = s_u if row == 0 else s_v
+            d_row = dx if row == 0 else dy
+            # rows of J_a and J_b (measure's), then [q x g, g] of each, summed
+            a0 = (1.0 - lam) / s if row == 0 else 0.0
+            a1 = (1.0 - lam) / s if row == 1 else 0.0
+            a2 = d_row * ga / s
+            b0 = lam / s if row == 0 else 0.0
+            b1 = lam / s if row == 1 else 0.0
+            b2 = d_row * gb / s
+            J_left[i, row, 0] = (ay * a2 - az * a1) + (by * b2 - bz * b1)
+            J_left[i, row, 1] = (az * a0 - ax * a2) + (bz * b0 - bx * b2)
+            J_left[i, row, 2] = (ax * a1 - ay * a0) + (bx * b1 - by * b0)
+            J_left[i, row, 3] = a0 + b0
+            J_left[i, row, 4] = a1 + b1
+            J_left[i, row, 5] = a2 + b2
+        J_spacing[i, 0, 0] = -cut_x / s_u**2
+        J_spacing[i, 0, 1] = 0.0
+        J_spacing[i, 1, 0] = 0.0
+        J_spacing[i, 1, 1] = -cut_y / s_v**2
+
+
+_rows = _kernels.compiled(_rows)
+
+
+def measure_chain(R: np.ndarray, t: np.ndarray, time_of_row: np.ndarray, data: dict,
+                  params: dict, want_jacobian: bool = True):
+    """``measure`` of the wire points ``data["a"], data["b"]`` (n, 3) moved by the chain (R
+    (nu, 3, 3), t (nu, 3) per time, ``time_of_row`` (n,) indices; or one pose R (3, 3), t (3,)
+    for every row), compiled. Returns r (n, 2) px, J_left (n, 2, 6) (the left perturbation of
+    the chain, as ``_geometry.left_jacobian``) or None, ``{"spacing": (n, 2, 2)}`` (empty
+    without Jacobians), valid (n,)."""
+    a, b, uv = (np.ascontiguousarray(data[k], dtype=float) for k in ("a", "b", "uv"))
+    n = len(uv)
+    if np.ndim(R) == 2:
+        R, t, time_of_row = np.asarray(R)[None], np.asarray(t)[None], np.zeros(n, np.intp)
+    usable, s_u, s_v = _geometry.usable_spacing(params["spacing"])
+    r = np.empty((n, RESIDUAL_DIM))
+    valid = np.empty(n, bool)
+    shape = (n, RESIDUAL_DIM, 6) if want_jacobian else (0, RESIDUAL_DIM, 6)
+    J_left, J_spacing = np.empty(shape), np.empty(shape[:2] + (2,))
+    _rows(np.ascontiguousarray(R, dtype=float), np.ascontiguousarray(t, dtype=float),
+          np.ascontiguousarray(time_of_row, dtype=np.intp), a, b, uv, float(s_u), float(s_v),
+          bool(usable), bool(want_jacobian), r, J_left, J_spacing, valid)
+    if not want_jacobian:
+        return r, None, {}, valid
+    return r, J_left, {"spacing": J_spacing}, valid
 
 
 # --- the numpy reference in terms of the pose ----------------------------------------------------
