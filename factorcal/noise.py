@@ -38,6 +38,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from factorcal.factors import _kernels
+
 from .parallel import map_ordered
 
 POSE_DOF = 6
@@ -217,24 +219,36 @@ class NoiseModel:
                          for Linv in self.frozen.values()))
 
     def inverse_factors(self, Jd) -> dict:
-        """{block size: L^-1 (nb, d, d)} with L L^T = Sigma_b (see block_factors)."""
-        return {d: np.concatenate(map_ordered(
-                    lambda c, idx=idx: lower_inverse(self._block_factor(Jd, idx[c])),
-                    _chunks(len(idx))))
-                for d, idx in self.blocks.items()}
+        """{block size: L^-1 (nb, d, d)} with L L^T = Sigma_b (see block_factors); by the
+        compiled kernel (``cholesky_inverse``) where the blocks hold at least
+        ``factors._kernels.MIN_RESIDUALS`` residuals."""
+        def inverse(S):
+            if compiled:
+                Linv, ok = cholesky_inverse(S)
+                if ok.all():
+                    return Linv
+            return lower_inverse(cholesky(S))  # numpy's, with its jitter where S is not PD
+
+        out = {}
+        for d, idx in self.blocks.items():
+            compiled = _kernels.use_for(idx.size)
+            out[d] = np.concatenate(map_ordered(
+                lambda c, idx=idx: inverse(self._block_cov(Jd, idx[c])), _chunks(len(idx))))
+        return out
 
     def block_factors(self, Jd):
         """(block size, L (nb, d, d)) with L L^T = Sigma_b, robust weights included."""
         for d, idx in self.blocks.items():
-            yield d, np.concatenate([self._block_factor(Jd, idx[c]) for c in _chunks(len(idx))])
+            yield d, np.concatenate([cholesky(self._block_cov(Jd, idx[c]))
+                                     for c in _chunks(len(idx))])
 
-    def _block_factor(self, Jd, idx):
-        """L (nb, d, d) of the noise blocks whose residual indices are idx (nb, d)."""
+    def _block_cov(self, Jd, idx):
+        """Sigma_b (nb, d, d) of the noise blocks whose residual indices are idx (nb, d)."""
         d = idx.shape[1]
         S = self._delta_cov(Jd[idx], idx)  # J Sigma J^T
         diag = S[:, np.arange(d), np.arange(d)] + self.sigma_meas[idx] ** 2
         S[:, np.arange(d), np.arange(d)] = diag / np.maximum(self.weights[idx], MIN_WEIGHT)
-        return cholesky(S)
+        return S
 
     def whiten(self, r, J, Jd=None):
         """Whiten per noise block: L_b^-1 r_b, L_b^-1 J_b with L_b L_b^T = Sigma_b (J may be
@@ -630,6 +644,57 @@ def _rows(J, idx, cols):
 def _chunks(nb: int):
     """Slices of at most BLOCK_CHUNK blocks covering range(nb)."""
     return [slice(s, s + BLOCK_CHUNK) for s in range(0, nb, BLOCK_CHUNK)] or [slice(0, 0)]
+
+
+def _cholesky_inverse_rows(S, Linv, ok):  # pragma: no cover - compiled by numba
+    """Per block b of S (nb, d, d) (lower triangle read): the Cholesky factor L (Cholesky-
+    Banachiewicz, row by row), then L^-1 into Linv by lower_inverse's forward substitution;
+    ok[b] False where a pivot is not positive (Linv[b] then undefined)."""
+    nb, d = S.shape[0], S.shape[1]
+    L = np.empty((d, d))
+    for b in range(nb):
+        good = True
+        for i in range(d):
+            for j in range(i + 1):
+                acc = S[b, i, j]
+                for k in range(j):
+                    acc -= L[i, k] * L[j, k]
+                if i == j:
+                    if not acc > 0.0:  # also NaN
+                        good = False
+                        break
+                    L[i, i] = np.sqrt(acc)
+                else:
+                    L[i, j] = acc / L[j, j]
+            if not good:
+                break
+        ok[b] = good
+        if not good:
+            continue
+        for i in range(d):
+            inv = 1.0 / L[i, i]
+            for j in range(i):
+                acc = 0.0
+                for k in range(j, i):
+                    acc += L[i, k] * Linv[b, k, j]
+                Linv[b, i, j] = acc * -inv
+            Linv[b, i, i] = inv
+            for j in range(i + 1, d):
+                Linv[b, i, j] = 0.0
+
+
+def cholesky_inverse(S):
+    """(L^-1 (nb, d, d), ok (nb,)) with L L^T = S per block, compiled (factors._kernels):
+    ``lower_inverse(cholesky(S))`` to rounding where every ok; a block that is not positive
+    definite has ok False (its caller then takes numpy's path with its jitter)."""
+    S = np.ascontiguousarray(S, dtype=float)
+    Linv = np.empty_like(S)
+    ok = np.empty(len(S), bool)
+    _cholesky_inverse_kernel(S, Linv, ok)
+    return Linv, ok
+
+
+_cholesky_inverse_kernel = _kernels.compiled(_cholesky_inverse_rows)
 
 
 def lower_inverse(L):

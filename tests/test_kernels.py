@@ -187,3 +187,40 @@ def test_solve_with_kernels_equals_solve_without(tmp_path, monkeypatch):
                                    rtol=COVARIANCE_RTOL,
                                    atol=COVARIANCE_RTOL * np.abs(cov).max(), err_msg=name)
     assert with_kernels.iterations == without.iterations
+
+
+@pytest.mark.parametrize("d, nb", [(1, 4), (6, 30), (24, 50), (96, 3)])
+def test_cholesky_inverse_kernel_equals_numpy(d, nb):
+    """The noise blocks' L^-1 (factorcal.noise.cholesky_inverse) against numpy's Cholesky and
+    forward substitution on blocks of the engine's sizes: to 1e-10 where they are well
+    conditioned (condition number under 10), and as accurate as numpy's (||L^-1 S L^-T - I||
+    at most 10x numpy's) at condition numbers up to 1e12, where two Cholesky factorisations
+    may differ by cond * eps; a block that is not positive definite (indefinite, singular,
+    NaN) is reported, not inverted."""
+    from factorcal.noise import cholesky, cholesky_inverse, lower_inverse
+
+    rng = np.random.default_rng(d)
+    for exact in (True, False):
+        if exact:  # condition numbers under about 10
+            A = rng.normal(size=(nb, d, d))
+            S = A @ np.swapaxes(A, 1, 2) / d + np.eye(d)
+        else:
+            A = rng.normal(size=(nb, d, d)) * np.logspace(-3, 3, d)
+            S = A @ np.swapaxes(A, 1, 2) + 1e-9 * np.eye(d)
+        Linv, ok = cholesky_inverse(S)
+        assert ok.all()
+        assert np.array_equal(np.triu(Linv, 1), np.zeros_like(Linv))  # lower triangular
+        ref = lower_inverse(cholesky(S))
+        if exact:
+            _close(Linv / np.abs(ref).max(), ref / np.abs(ref).max(), f"L^-1 d={d}", 1e-10)
+        else:
+            def backward(X):
+                return np.abs(X @ S @ np.swapaxes(X, 1, 2) - np.eye(d)).max(axis=(1, 2))
+            assert np.all(backward(Linv) <= 10 * backward(ref) + 1e-12)
+    bad = S.copy()
+    bad[0] = -np.eye(d)
+    if nb > 2:
+        bad[1, -1, -1] = 0.0 if d == 1 else bad[1, -1, -1] * -1.0
+        bad[2, 0, 0] = np.nan
+    _, ok = cholesky_inverse(bad)
+    assert list(np.flatnonzero(~ok)) == ([0, 1, 2] if nb > 2 else [0])
