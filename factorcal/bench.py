@@ -785,8 +785,10 @@ def scaling(frames, repeats: int, workdir: Path) -> list[dict]:
 
 def cold_start(workdir: Path, n: int) -> dict:
     """The n-frame solve of ``scaling`` in a new process: seconds to import factorcal (numpy,
-    gtsam, OpenCV, SciPy), of its first solve and of a second one in the same process (what a
-    long-lived process, e.g. a robot loop re-solving after each pose, pays from then on)."""
+    gtsam, OpenCV, SciPy), of its first solve and of a second and third one in the same process
+    (what a long-lived process, e.g. a robot loop re-solving after each pose, pays from then
+    on), and whether each took the compiled kernels (factors._kernels: a second large problem
+    takes them, and pays numba's load)."""
     import subprocess
     import sys
 
@@ -795,10 +797,12 @@ def cold_start(workdir: Path, n: int) -> dict:
         "from factorcal.dataset import load_dataset\n"
         "from factorcal.solve import calibrate\n"
         "t1 = time.perf_counter(); ds = load_dataset(%r)\n"
-        "t2 = time.perf_counter(); calibrate(ds); t3 = time.perf_counter(); calibrate(ds)\n"
-        "t4 = time.perf_counter()\n"
-        "print(json.dumps({'import_s': t1 - t0, 'load_s': t2 - t1, 'first_s': t3 - t2, "
-        "'second_s': t4 - t3}))\n") % str(Path(workdir) / f"scale_{n}")
+        "t = [time.perf_counter()]; kernels = []\n"
+        "for _ in range(3):\n"
+        "    kernels.append(calibrate(ds).problem.kernels); t.append(time.perf_counter())\n"
+        "print(json.dumps({'import_s': t1 - t0, 'load_s': t[0] - t1, 'first_s': t[1] - t[0], "
+        "'second_s': t[2] - t[1], 'third_s': t[3] - t[2], 'kernels': kernels}))\n"
+    ) % str(Path(workdir) / f"scale_{n}")
     env = user_env()
     subprocess.run([sys.executable, "-c", "import factorcal.dataset, factorcal.solve"],
                    capture_output=True, env=env)  # compiles them: untimed
@@ -809,10 +813,16 @@ def cold_start(workdir: Path, n: int) -> dict:
 
 
 def cold_table(row: dict) -> list[str]:
+    def solve(key, k):
+        took = row.get("kernels", [False] * 3)[k]
+        return f"{row[key]:.2f} s ({'kernels' if took else 'numpy'})"
+
     return [f"Cold and warm, {row['frames']:,} frames in a new process: imports "
             f"{row['import_s']:.2f} s, loading the dataset {row['load_s']:.2f} s, first solve "
-            f"{row['first_s']:.2f} s, second solve {row['second_s']:.2f} s (the table above: "
-            "warm, in the bench's process)."]
+            f"{solve('first_s', 0)}, second {solve('second_s', 1)}, third "
+            f"{solve('third_s', 2)} (the compiled kernels from a process's second large "
+            "problem on, numba's load in that one's time; the table above: warm, in the "
+            "bench's process)."]
 
 
 def scaling_table(rows: list[dict]) -> list[str]:

@@ -211,6 +211,8 @@ class Problem:
         #: offset, J or None, J_d or None, valid).
         self._memo: tuple | None = None
         self._interp_sensors = sorted({g.interp for g in self.groups if g.interp is not None})
+        #: whether this problem's large groups take the compiled kernels (factors._kernels)
+        self.kernels = _kernels.for_problem(max(g.size for g in self.groups), self.n_residuals)
         self.noise = NoiseModel(self)
         if self.n_residuals < self.n_params:
             raise InputError(
@@ -771,14 +773,14 @@ class Problem:
                 Rr, tr = np.broadcast_to(R, (grp.n, 3, 3)), np.broadcast_to(t, (grp.n, 3))
             else:
                 Rr, tr = (R, t) if grp.per_time_rows == 1 else (R[grp.uidx], t[grp.uidx])
-            measure = (pose_loop.measure_pose_compiled if _kernels.use_for(grp.size)
-                       else pose_loop.measure_pose)
+            compiled = self.kernels and _kernels.use_for(grp.size)
+            measure = pose_loop.measure_pose_compiled if compiled else pose_loop.measure_pose
             res, J_left, ok = measure(Rr, tr, want_jac)
         else:
             mod = REGISTRY[grp.kind]
             data = grp.data if moved is None else {**grp.data, **moved}
             if (hasattr(mod, "measure_chain") and not mod.POINT_PARAMETERS
-                    and _kernels.use_for(grp.size)):
+                    and self.kernels and _kernels.use_for(grp.size)):
                 # the factor's compiled kernel: chain, residual and left Jacobian in one pass
                 params = {role: values[name] if known is None else known
                           for role, (name, known) in grp.data["parameters"].items()}

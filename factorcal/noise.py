@@ -231,7 +231,7 @@ class NoiseModel:
 
         out = {}
         for d, idx in self.blocks.items():
-            compiled = _kernels.use_for(idx.size)
+            compiled = self.p.kernels and _kernels.use_for(idx.size)
             out[d] = np.concatenate(map_ordered(
                 lambda c, idx=idx: inverse(self._block_cov(Jd, idx[c])), _chunks(len(idx))))
         return out

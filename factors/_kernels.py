@@ -4,7 +4,7 @@ A factor module may give, beside its numpy formula (the reference), a plain-Pyth
 rows that computes the same residual and left Jacobian in one pass; ``compiled`` turns it into a
 numba kernel on first use. The engine calls a kernel only for a group of at least
 ``MIN_RESIDUALS`` residuals (``use_for``): below that the numpy formula costs less than the
-kernel's first use in a process.
+kernel's call.
 
 Measured (2-core VM, numba 0.68): importing numba costs about 0.26 s and the first cached
 kernel of a process about 0.35 s more (numba's code generator starts), a further kernel about
@@ -12,11 +12,15 @@ kernel of a process about 0.35 s more (numba's code generator starts), a further
 ``__pycache__`` beside the factor's source (numba's ``cache=True``; numba falls back to the
 user's cache folder where that one is read-only), so a user's second process loads it instead.
 In the 3,000-frame solve of ``factorcal bench`` (54,000 wire and 18,180 loop residuals) they
-save about 0.1 s a solve (0.74 -> 0.64 s), so they pay from the fourth large solve of a process
-(a robot loop re-solving after each pose, ``validate --blocks``); a one-off ``factorcal
-calibrate`` of 3,000 frames pays about 0.2 s more than it saves.
+save 0.1-0.25 s a solve, against the 0.5-0.7 s of that first load.
 
-``FACTORCAL_KERNELS=0`` (or a missing numba) leaves every group to the numpy formula.
+So a process takes them where they pay (``for_problem``, decided once per problem): from its
+second problem with a large group on (a robot loop re-solving after each pose, ``validate
+--blocks``, the bench), or at once for a problem of ``LOAD_AT_RESIDUALS`` residuals, whose one
+solve repays the load. A one-off ``factorcal calibrate`` of 3,000 frames stays on numpy (in the
+whole job the kernels had cost 0.47 s more than they saved). ``FACTORCAL_KERNELS=1`` takes them
+for every large group from the first problem on, ``FACTORCAL_KERNELS=0`` (or a missing numba)
+never.
 """
 
 from __future__ import annotations
@@ -25,13 +29,24 @@ import os
 
 #: groups with fewer residuals stay on numpy (see the module docstring)
 MIN_RESIDUALS = 10_000
+#: a problem with this many residuals takes the kernels from its first solve on: one solve
+#: saves more than numba's first load costs (see the module docstring)
+LOAD_AT_RESIDUALS = 200_000
 
 _STATE: dict = {}
+_OFF = ("0", "no", "off", "false")
+_ON = ("1", "yes", "on", "true")
+
+
+def _mode() -> str:
+    """FACTORCAL_KERNELS as 'off', 'on' or 'auto' (unset or anything else)."""
+    v = os.environ.get("FACTORCAL_KERNELS", "").strip().lower()
+    return "off" if v in _OFF else "on" if v in _ON else "auto"
 
 
 def enabled() -> bool:
     """Kernels may be used: ``FACTORCAL_KERNELS`` is not 0 and numba imports (once a process)."""
-    if os.environ.get("FACTORCAL_KERNELS", "").strip() in ("0", "no", "off", "false"):
+    if _mode() == "off":
         return False
     if "numba" not in _STATE:
         try:
@@ -43,8 +58,25 @@ def enabled() -> bool:
 
 
 def use_for(residuals: int) -> bool:
-    """Whether a group of ``residuals`` residuals takes its factor's kernel."""
+    """Whether a group of ``residuals`` residuals takes its factor's kernel (in a problem that
+    takes kernels at all: ``for_problem``)."""
     return residuals >= MIN_RESIDUALS and enabled()
+
+
+def for_problem(largest_group: int, residuals: int) -> bool:
+    """Whether a new problem (its largest group and all its residuals) takes the kernels; see
+    the module docstring. Counts the problems with a large group this process has seen."""
+    if largest_group < MIN_RESIDUALS:
+        return False
+    seen = _STATE.get("large_problems", 0)
+    _STATE["large_problems"] = seen + 1
+    mode = _mode()
+    if mode == "off":
+        return False
+    if mode == "auto" and not (seen or residuals >= LOAD_AT_RESIDUALS
+                               or _STATE.get("numba") is not None):
+        return False  # a first large problem: numpy, numba not imported
+    return enabled()
 
 
 class compiled:

@@ -69,9 +69,11 @@ def test_bench_command_writes_json(tmp_path):
     assert any("3,000-frame" in n for n in names) is False  # --quick stops at 1,000 frames
     assert any("growth" in n for n in names) is False
     assert any("10,000-frame" in n for n in names) is False
-    # cold and warm apart: a new process solved the largest quick size twice
+    # cold and warm apart: a new process solved the largest quick size three times, on numpy
+    # first, then (its second large problem) on the compiled kernels
     cold = doc["cold_start"]
-    assert cold["frames"] == 1000 and cold["import_s"] > 0 and cold["second_s"] > 0
+    assert cold["frames"] == 1000 and cold["import_s"] > 0 and cold["third_s"] > 0
+    assert cold["kernels"] == [False, True, True]
     # the whole job ran as a user runs it, on the quick recording: a report, no 3,000 target
     job = doc["whole_job"]
     assert job["frames"] == 30 and job["report"] and job["seconds"] > 0

@@ -134,10 +134,38 @@ def test_kernels_only_for_large_groups_and_when_enabled(monkeypatch):
     assert not _kernels.use_for(10 * _kernels.MIN_RESIDUALS)
 
 
+def test_kernels_taken_where_they_repay_numbas_load(monkeypatch):
+    """FACTORCAL_KERNELS unset: a process's first problem with a large group stays on numpy
+    (numba not even imported) unless it is large enough to repay the load in one solve, its
+    later ones take the kernels; set to 1, the first does; set to 0, none. A problem without a
+    large group neither takes them nor counts."""
+    small, large = _kernels.MIN_RESIDUALS - 1, _kernels.MIN_RESIDUALS
+    huge = _kernels.LOAD_AT_RESIDUALS
+    monkeypatch.delenv("FACTORCAL_KERNELS", raising=False)
+    for state, first_large, huge_first in (({}, False, True), ({"numba": object()}, True, True)):
+        # a new process; then one where numba is already loaded
+        monkeypatch.setattr(_kernels, "_STATE", dict(state))
+        monkeypatch.setattr(_kernels, "enabled", lambda: True)
+        assert not _kernels.for_problem(small, 10 * huge)
+        assert _kernels.for_problem(large, large) is first_large
+        assert _kernels.for_problem(large, large)
+        monkeypatch.setattr(_kernels, "_STATE", dict(state))
+        assert _kernels.for_problem(large, huge) is huge_first
+    monkeypatch.setattr(_kernels, "_STATE", {})
+    monkeypatch.setenv("FACTORCAL_KERNELS", "1")
+    assert _kernels.for_problem(large, large)
+    monkeypatch.setenv("FACTORCAL_KERNELS", "0")
+    assert not _kernels.for_problem(large, huge) and not _kernels.for_problem(large, huge)
+    monkeypatch.setattr(_kernels, "_STATE", {})
+    monkeypatch.setenv("FACTORCAL_KERNELS", "auto")
+    assert not _kernels.for_problem(large, large)
+    assert "numba" not in _kernels._STATE  # the first large problem does not import numba
+
+
 def _both_ways(monkeypatch, fn):
     """fn() with every group on its kernel, then with none."""
     monkeypatch.setattr(_kernels, "MIN_RESIDUALS", 0)
-    monkeypatch.delenv("FACTORCAL_KERNELS", raising=False)
+    monkeypatch.setenv("FACTORCAL_KERNELS", "1")  # from the first problem on
     with_kernels = fn()
     monkeypatch.setenv("FACTORCAL_KERNELS", "0")
     return with_kernels, fn()
@@ -161,10 +189,13 @@ def test_engine_with_kernels_equals_engine_without(tmp_path, monkeypatch, rig):
                             for i in problem.graph.streams}
 
     def evaluations():
+        problem.kernels = _kernels.for_problem(max(g.size for g in problem.groups),
+                                               problem.n_residuals)
         problem.forget_last_evaluation()
-        return problem.evaluate(x), problem.residuals(x, want_noise=True)
+        return problem.kernels, problem.evaluate(x), problem.residuals(x, want_noise=True)
 
-    (ref_k, merged_k), (ref_n, merged_n) = _both_ways(monkeypatch, evaluations)
+    (on, ref_k, merged_k), (off, ref_n, merged_n) = _both_ways(monkeypatch, evaluations)
+    assert on and not off
     for k, what in enumerate(("r", "J", "J_delta")):
         _close(ref_k[k], ref_n[k], f"{rig} evaluate {what}", ENGINE_ATOL)
     np.testing.assert_array_equal(ref_k[3], ref_n[3])
@@ -177,6 +208,7 @@ def test_solve_with_kernels_equals_solve_without(tmp_path, monkeypatch):
     ds = load_dataset(tmp_path)
     with_kernels, without = _both_ways(monkeypatch, lambda: calibrate(ds))
     assert with_kernels.problem.n_residuals >= 1000
+    assert with_kernels.problem.kernels and not without.problem.kernels
     for name, value in without.values.items():
         got = with_kernels.values[name]
         for g, w in zip(*((v if isinstance(v, tuple) else (v,)) for v in (got, value))):
