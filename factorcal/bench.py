@@ -788,9 +788,12 @@ def cold_start(workdir: Path, n: int) -> dict:
     gtsam, OpenCV, SciPy), of its first solve and of a second and third one in the same process
     (what a long-lived process, e.g. a robot loop re-solving after each pose, pays from then
     on), and whether each took the compiled kernels (factors._kernels: a second large problem
-    takes them, and pays numba's load)."""
+    takes them, and pays numba's load). Then the kernels' own cold costs, each in a new process
+    with ``FACTORCAL_KERNELS=1`` (kernels from the first solve on): compiling them (an empty
+    numba cache, as at a fresh install's first use) and loading them from the cache."""
     import subprocess
     import sys
+    import tempfile
 
     code = (
         "import time, json; t0 = time.perf_counter()\n"
@@ -798,18 +801,31 @@ def cold_start(workdir: Path, n: int) -> dict:
         "from factorcal.solve import calibrate\n"
         "t1 = time.perf_counter(); ds = load_dataset(%r)\n"
         "t = [time.perf_counter()]; kernels = []\n"
-        "for _ in range(3):\n"
+        "for _ in range(%d):\n"
         "    kernels.append(calibrate(ds).problem.kernels); t.append(time.perf_counter())\n"
-        "print(json.dumps({'import_s': t1 - t0, 'load_s': t[0] - t1, 'first_s': t[1] - t[0], "
-        "'second_s': t[2] - t[1], 'third_s': t[3] - t[2], 'kernels': kernels}))\n"
-    ) % str(Path(workdir) / f"scale_{n}")
-    env = user_env()
+        "print(json.dumps({'import_s': t1 - t0, 'load_s': t[0] - t1, "
+        "'solves_s': [b - a for a, b in zip(t, t[1:])], 'kernels': kernels}))\n")
+    data = str(Path(workdir) / f"scale_{n}")
+
+    def child(solves, **extra):
+        env = {**user_env(), **extra}
+        p = subprocess.run([sys.executable, "-c", code % (data, solves)], capture_output=True,
+                           text=True, env=env)
+        if p.returncode != 0:
+            raise RuntimeError(f"cold start: exit {p.returncode}: {p.stderr}")
+        return json.loads(p.stdout.strip().splitlines()[-1])
+
     subprocess.run([sys.executable, "-c", "import factorcal.dataset, factorcal.solve"],
-                   capture_output=True, env=env)  # compiles them: untimed
-    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
-    if p.returncode != 0:
-        raise RuntimeError(f"cold start: exit {p.returncode}: {p.stderr}")
-    return {"frames": n, **json.loads(p.stdout.strip().splitlines()[-1])}
+                   capture_output=True, env=user_env())  # compiles them: untimed
+    row = child(3)
+    with tempfile.TemporaryDirectory() as cache:
+        compiling = child(1, FACTORCAL_KERNELS="1", NUMBA_CACHE_DIR=cache)
+        cached = child(1, FACTORCAL_KERNELS="1", NUMBA_CACHE_DIR=cache)
+    return {"frames": n, "import_s": row["import_s"], "load_s": row["load_s"],
+            "first_s": row["solves_s"][0], "second_s": row["solves_s"][1],
+            "third_s": row["solves_s"][2], "kernels": row["kernels"],
+            "kernels_compiling_first_s": compiling["solves_s"][0],
+            "kernels_cached_first_s": cached["solves_s"][0]}
 
 
 def cold_table(row: dict) -> list[str]:
@@ -822,7 +838,10 @@ def cold_table(row: dict) -> list[str]:
             f"{solve('first_s', 0)}, second {solve('second_s', 1)}, third "
             f"{solve('third_s', 2)} (the compiled kernels from a process's second large "
             "problem on, numba's load in that one's time; the table above: warm, in the "
-            "bench's process)."]
+            "bench's process). A first solve on the kernels (FACTORCAL_KERNELS=1): "
+            f"{row['kernels_compiling_first_s']:.2f} s compiling them (an empty numba cache: "
+            f"once per install), {row['kernels_cached_first_s']:.2f} s loading them from the "
+            "cache."]
 
 
 def scaling_table(rows: list[dict]) -> list[str]:

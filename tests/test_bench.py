@@ -74,6 +74,7 @@ def test_bench_command_writes_json(tmp_path):
     cold = doc["cold_start"]
     assert cold["frames"] == 1000 and cold["import_s"] > 0 and cold["third_s"] > 0
     assert cold["kernels"] == [False, True, True]
+    assert cold["kernels_compiling_first_s"] > 0 and cold["kernels_cached_first_s"] > 0
     # the whole job ran as a user runs it, on the quick recording: a report, no 3,000 target
     job = doc["whole_job"]
     assert job["frames"] == 30 and job["report"] and job["seconds"] > 0
