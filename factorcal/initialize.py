@@ -594,19 +594,49 @@ def _pose_loop_residual(n, sigma):
     return z, natural
 
 
+def view_median_errors(obj, img, R, t, Kmat, dist):
+    """Each view's median reprojection error (px) at T_camera_board = (R[k], t[k]): the median
+    over its corners of ``_reprojection`` (a corner behind the camera counts BEHIND_CAMERA px,
+    and so does one within camera_corner.MIN_DEPTH_M in front of it), for every view (each
+    with at least one corner) in one pass. The projection is
+    OpenCV's 5-coefficient model as factors.camera_corner writes it (cv2.projectPoints' to
+    rounding), the medians numpy's (the mean of the two middle errors of an even count; NaN
+    where a view has a NaN error). One projectPoints and median per view and candidate had
+    taken 1 s of a 1,000-view hand-eye start."""
+    from factorcal.factors import camera_corner
+
+    counts = np.array([len(o) for o in obj])
+    view_of = np.repeat(np.arange(len(obj)), counts)
+    P = np.einsum("nij,nj->ni", np.asarray(R, float)[view_of], np.concatenate(obj)) \
+        + np.asarray(t, float)[view_of]
+    K = np.r_[Kmat[0, 0], Kmat[1, 1], Kmat[0, 2], Kmat[1, 2],
+              np.zeros(5) if dist is None else np.resize(np.asarray(dist, float).ravel(), 5)]
+    uv = camera_corner._project(P, K, want_jacobians=False)[0]
+    e = np.linalg.norm(uv - np.concatenate(img), axis=1)
+    if not np.isfinite(K).all():
+        e[:] = np.nan  # as projectPoints' NaN pixels
+    e = np.where(P[:, 2] > camera_corner.MIN_DEPTH_M, e, BEHIND_CAMERA)  # (NaN depth too)
+    starts = np.r_[0, np.cumsum(counts)[:-1]]
+    nan_view = np.add.reduceat(np.isnan(e), starts) > 0
+    order = np.lexsort((e, view_of))  # by view, then error (NaN last)
+    es = e[order]
+    lo, hi = starts + (counts - 1) // 2, starts + counts // 2
+    return np.where(nan_view, np.nan, (es[lo] + es[hi]) / 2)
+
+
 def _view_residual(n, data: _ViewData):
     """items[0] is the measured T_camera_board^-1; the rest is the chain camera -> board."""
 
-    def errors(items):
+    def medians(items):
         R, t = _product(items[1:], n)
-        return [_reprojection(o, i, R[k], t[k], data.Kmat, data.dist)
-                for k, (o, i) in enumerate(zip(data.obj, data.img))]
+        R, t = np.broadcast_to(R, (n, 3, 3)), np.broadcast_to(t, (n, 3))
+        return view_median_errors(data.obj, data.img, R, t, data.Kmat, data.dist)
 
     def z(items):
-        return np.array([np.median(e) for e in errors(items)]) / data.sigma_px
+        return medians(items) / data.sigma_px
 
     def natural(items):
-        med = np.median([np.median(e) for e in errors(items)])
+        med = np.median(medians(items))
         return f"median reprojection error {med:.3g} px against sigma_px {data.sigma_px:g}"
 
     return z, natural

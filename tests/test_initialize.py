@@ -281,3 +281,33 @@ def test_lm_descends_from_a_start_whose_gauss_newton_step_raises_the_cost(tmp_pa
         if isinstance(value, tuple) and np.shape(value[0]) == (3, 3):
             assert np.max(np.abs(again.values[name][1] - value[1])) < 1e-7, name
             assert np.max(np.abs(again.values[name][0] - value[0])) < 1e-7, name
+
+
+def test_view_median_errors_equal_opencvs_per_view_medians():
+    """The fit check's per-view median reprojection error in one pass (view_median_errors)
+    against one cv2.projectPoints and np.median per view (_reprojection), on views of 1 to 59
+    corners (odd and even counts) through a distorted camera, some of them behind it, and a
+    view with a NaN corner: the same to 1e-9 px, behind-camera and NaN views alike."""
+    rng = np.random.default_rng(0)
+    Kmat = np.array([[800.0, 0, 320], [0, 790, 240], [0, 0, 1]])
+    dist = np.array([0.1, -0.05, 0.001, -0.002, 0.01])
+    obj, img, R, t = [], [], [], []
+    for k in range(40):
+        c = int(rng.integers(1, 60))
+        o = np.c_[rng.uniform(-0.1, 0.1, (c, 2)), np.zeros(c)]
+        Rk = cv2.Rodrigues(rng.normal(size=3) * 0.3)[0]
+        tk = rng.normal(size=3) * 0.05 + [0, 0, 0.5 if k % 7 else -0.05]  # every 7th behind
+        uv = cv2.projectPoints(o, cv2.Rodrigues(Rk)[0], tk, Kmat, dist)[0].reshape(-1, 2)
+        uv = uv + rng.normal(size=(c, 2))
+        if k == 5:
+            uv[0, 1] = np.nan
+        obj.append(o)
+        img.append(uv)
+        R.append(Rk)
+        t.append(tk)
+    got = initialize.view_median_errors(obj, img, np.array(R), np.array(t), Kmat, dist)
+    ref = np.array([np.median(initialize._reprojection(o, i, Rk, tk, Kmat, dist))
+                    for o, i, Rk, tk in zip(obj, img, R, t)])
+    np.testing.assert_array_equal(np.isnan(got), np.isnan(ref))
+    assert np.isnan(ref[5]) and (ref == initialize.BEHIND_CAMERA).sum() >= 5
+    np.testing.assert_allclose(got[~np.isnan(ref)], ref[~np.isnan(ref)], rtol=0, atol=1e-9)
