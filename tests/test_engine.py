@@ -48,19 +48,25 @@ def _perturbed(x, v, c, eps):
     return out
 
 
-@pytest.mark.parametrize("rig", sorted(RIGS))
-def test_problem_jacobian_matches_central_differences(tmp_path, rig):
-    """Every variable's columns, through chains walked forward and backward."""
-    simulate(rig, tmp_path, seed=3)
-    problem = Problem(load_dataset(tmp_path))
+def moved_start(problem, rng):
+    """The closed-form start moved by about 1e-2 (rad, m) on every pose and 1e-3 (relative) on
+    every other variable: a point away from the truth."""
     x = initial_values(problem)
-    rng = np.random.default_rng(7)
-    # move away from the (near-zero residual) initial point, not only at identity
     for v in problem.variables.values():
         if v.kind in ("pose", "pose_sample"):
             x[v.name] = compose(*x[v.name], *se3_exp(rng.normal(size=6) * 1e-2))
         else:
             x[v.name] = x[v.name] * (1 + rng.normal(size=v.dim) * 1e-3)
+    return x
+
+
+@pytest.mark.parametrize("rig", sorted(RIGS))
+def test_problem_jacobian_matches_central_differences(tmp_path, rig):
+    """Every variable's columns, through chains walked forward and backward."""
+    simulate(rig, tmp_path, seed=3)
+    problem = Problem(load_dataset(tmp_path))
+    # away from the (near-zero residual) initial point, not only at identity
+    x = moved_start(problem, np.random.default_rng(7))
     r, J, _, _ = problem.evaluate(x)
     for v in problem.variables.values():
         for c in range(v.dim):

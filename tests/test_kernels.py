@@ -17,9 +17,8 @@ from factorcal.dataset import load_dataset
 from factorcal.datasets.rigs import simulate
 from factorcal.engine import Problem
 from factorcal.factors import _geometry, _kernels, pose_loop, us_wire
-from factorcal.initialize import initial_values
-from factorcal.lie import compose, se3_exp
 from factorcal.solve import calibrate
+from test_engine import moved_start
 from test_factors import (LOG_TEST_ANGLES_RAD, NEAR_PI_OFFSETS_RAD, SPACING_M_PER_PX,
                           poses_with_angles, us_wire_scene)
 
@@ -178,13 +177,8 @@ def test_engine_with_kernels_equals_engine_without(tmp_path, monkeypatch, rig):
     simulate(rig, tmp_path, seed=3)
     problem = Problem(load_dataset(tmp_path))
     assert {g.kind for g in problem.groups} & {"us_wire", "loop"}
-    x = initial_values(problem)
     rng = np.random.default_rng(5)
-    for v in problem.variables.values():
-        if v.kind in ("pose", "pose_sample"):
-            x[v.name] = compose(*x[v.name], *se3_exp(rng.normal(size=6) * 1e-2))
-        else:
-            x[v.name] = x[v.name] * (1 + rng.normal(size=v.dim) * 1e-3)
+    x = moved_start(problem, rng)
     problem.stream_delta = {i: rng.normal(size=(len(problem.graph.edge(i).stream.t), 6)) * 1e-3
                             for i in problem.graph.streams}
 
