@@ -10,8 +10,8 @@ into the sensor frame (``factors._geometry``); the pose loop measures a whole cy
 
 A factor may also give a compiled kernel of its rows (``factors._kernels``: numba, used for groups
 of at least ``MIN_RESIDUALS`` residuals): ``measure_chain`` for a point factor without point
-parameters (us_wire: the chain's pose per time, the residual and the left Jacobian in one pass),
-``measure_pose_compiled`` for the pose loop. The numpy formulas stay the reference they are tested
+parameters (us_wire, camera_corner: the chain's pose per time, the residual and the left Jacobian
+in one pass), ``measure_pose_compiled`` for the pose loop. The numpy formulas stay the reference they are tested
 against (tests/test_kernels.py).
 """
 

@@ -48,7 +48,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from factorcal.factors import _geometry, _gtsam
+from factorcal.factors import _geometry, _gtsam, _kernels
 from factorcal.factors._noise import pixel_sigmas
 
 KIND = "corner"
@@ -162,6 +162,112 @@ def measure(q: dict, data: dict, params: dict, want_jacobian: bool = True):
     J_P[~valid] = 0.0
     J_K[~valid] = 0.0
     return r, {"p_board": J_P}, {"intrinsics": J_K}, valid
+
+
+# --- the compiled kernel: chain pose -> residual and left Jacobian in one pass ---------------
+
+def _rows(R, t, time_of_row, p, uv, K, K_ok, want_jacobian, r, J_left, J_K,
+          valid):  # pragma: no cover - compiled by numba; ``_rows.py`` runs it as Python
+    """Every row i of ``measure`` after the chain ``(R, t)[time_of_row[i]]`` moved its board
+    point ``p`` (n, 3) into the camera frame: writes r (n, 2) px, J_left (n, 2, 6)
+    (``factors._geometry.left_jacobian`` of J_P: ``[P x g, g]`` per residual row g), J_K
+    (n, 2, 9) and valid (n,). The same operations in the same order as ``_project`` and
+    ``measure``; ``K_ok``: every entry of K is finite."""
+    fx, fy, cx, cy, k1, k2, p1, p2, k3 = K[0], K[1], K[2], K[3], K[4], K[5], K[6], K[7], K[8]
+    for i in range(p.shape[0]):
+        k = time_of_row[i]
+        X = R[k, 0, 0] * p[i, 0] + R[k, 0, 1] * p[i, 1] + R[k, 0, 2] * p[i, 2] + t[k, 0]
+        Y = R[k, 1, 0] * p[i, 0] + R[k, 1, 1] * p[i, 1] + R[k, 1, 2] * p[i, 2] + t[k, 1]
+        Z = R[k, 2, 0] * p[i, 0] + R[k, 2, 1] * p[i, 1] + R[k, 2, 2] * p[i, 2] + t[k, 2]
+        u = uv[i, 0]
+        v = uv[i, 1]
+        ok = K_ok and np.isfinite(X + Y + Z) and np.isfinite(u + v) and Z > MIN_DEPTH_M
+        valid[i] = ok
+        if not ok:
+            r[i, 0] = DEGENERATE_RESIDUAL[0]
+            r[i, 1] = DEGENERATE_RESIDUAL[1]
+            if want_jacobian:
+                for row in range(RESIDUAL_DIM):
+                    for c in range(6):
+                        J_left[i, row, c] = 0.0
+                    for c in range(INTRINSICS_DIM):
+                        J_K[i, row, c] = 0.0
+            continue
+        inv_z = 1.0 / Z
+        x = X * inv_z
+        y = Y * inv_z
+        r2 = x * x + y * y
+        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+        yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+        r[i, 0] = (fx * xd + cx) - u
+        r[i, 1] = (fy * yd + cy) - v
+        if not want_jacobian:
+            continue
+        dradial_dr2 = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)
+        d00 = radial + 2.0 * x * x * dradial_dr2 + 2.0 * p1 * y + 6.0 * p2 * x
+        d01 = 2.0 * x * y * dradial_dr2 + 2.0 * p1 * x + 2.0 * p2 * y
+        d11 = radial + 2.0 * y * y * dradial_dr2 + 6.0 * p1 * y + 2.0 * p2 * x
+        for row in range(RESIDUAL_DIM):
+            if row == 0:
+                g0 = fx * d00 * inv_z
+                g1 = fx * d01 * inv_z
+                g2 = -fx * (d00 * x + d01 * y) * inv_z
+            else:
+                g0 = fy * d01 * inv_z
+                g1 = fy * d11 * inv_z
+                g2 = -fy * (d01 * x + d11 * y) * inv_z
+            J_left[i, row, 0] = Y * g2 - Z * g1
+            J_left[i, row, 1] = Z * g0 - X * g2
+            J_left[i, row, 2] = X * g1 - Y * g0
+            J_left[i, row, 3] = g0
+            J_left[i, row, 4] = g1
+            J_left[i, row, 5] = g2
+        for c in range(INTRINSICS_DIM):
+            J_K[i, 0, c] = 0.0
+            J_K[i, 1, c] = 0.0
+        J_K[i, 0, 0] = xd
+        J_K[i, 1, 1] = yd
+        J_K[i, 0, 2] = 1.0
+        J_K[i, 1, 3] = 1.0
+        J_K[i, 0, 4] = fx * x * r2
+        J_K[i, 1, 4] = fy * y * r2
+        J_K[i, 0, 5] = fx * x * r2**2
+        J_K[i, 1, 5] = fy * y * r2**2
+        J_K[i, 0, 6] = fx * 2.0 * x * y
+        J_K[i, 1, 6] = fy * (r2 + 2.0 * y * y)
+        J_K[i, 0, 7] = fx * (r2 + 2.0 * x * x)
+        J_K[i, 1, 7] = fy * 2.0 * x * y
+        J_K[i, 0, 8] = fx * x * r2**3
+        J_K[i, 1, 8] = fy * y * r2**3
+
+
+_rows = _kernels.compiled(_rows)
+
+
+def measure_chain(R: np.ndarray, t: np.ndarray, time_of_row: np.ndarray, data: dict,
+                  params: dict, want_jacobian: bool = True):
+    """``measure`` of the board points ``data["p_board"]`` (n, 3) moved by the chain (R
+    (nu, 3, 3), t (nu, 3) per time, ``time_of_row`` (n,) indices; or one pose R (3, 3), t (3,)
+    for every row), compiled. Returns r (n, 2) px, J_left (n, 2, 6) (the left perturbation of
+    the chain, as ``_geometry.left_jacobian``) or None, ``{"intrinsics": (n, 2, 9)}`` (empty
+    without Jacobians), valid (n,)."""
+    p, uv = (np.ascontiguousarray(data[k], dtype=float) for k in ("p_board", "uv"))
+    n = len(uv)
+    if np.ndim(R) == 2:
+        R, t, time_of_row = np.asarray(R)[None], np.asarray(t)[None], np.zeros(n, np.intp)
+    K = np.ascontiguousarray(params["intrinsics"], dtype=float).reshape(INTRINSICS_DIM)
+    r = np.empty((n, RESIDUAL_DIM))
+    valid = np.empty(n, bool)
+    rows = n if want_jacobian else 0
+    J_left = np.empty((rows, RESIDUAL_DIM, 6))
+    J_K = np.empty((rows, RESIDUAL_DIM, INTRINSICS_DIM))
+    _rows(np.ascontiguousarray(R, dtype=float), np.ascontiguousarray(t, dtype=float),
+          np.ascontiguousarray(time_of_row, dtype=np.intp), p, uv, K,
+          bool(np.all(np.isfinite(K))), bool(want_jacobian), r, J_left, J_K, valid)
+    if not want_jacobian:
+        return r, None, {}, valid
+    return r, J_left, {"intrinsics": J_K}, valid
 
 
 def project(R: np.ndarray, t: np.ndarray, p_board: np.ndarray, K: np.ndarray) -> np.ndarray:

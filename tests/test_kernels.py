@@ -16,11 +16,11 @@ import pytest
 from factorcal.dataset import load_dataset
 from factorcal.datasets.rigs import simulate
 from factorcal.engine import Problem
-from factorcal.factors import _geometry, _kernels, pose_loop, us_wire
+from factorcal.factors import _geometry, _kernels, camera_corner, pose_loop, us_wire
 from factorcal.solve import calibrate
 from test_engine import moved_start
-from test_factors import (LOG_TEST_ANGLES_RAD, NEAR_PI_OFFSETS_RAD, SPACING_M_PER_PX,
-                          poses_with_angles, us_wire_scene)
+from test_factors import (K_CAMERA, LOG_TEST_ANGLES_RAD, N_CAMERA_VIEWS, NEAR_PI_OFFSETS_RAD,
+                          SPACING_M_PER_PX, camera_scene, poses_with_angles, us_wire_scene)
 
 #: kernel against numpy, relative to each entry's size (and 1): the same operations, with
 #: sums in another order (measured about 1e-15 row by row)
@@ -99,6 +99,64 @@ def test_us_wire_kernel_one_pose_for_all_rows():
     _close(got[1], ref[1], "J_left")
 
 
+def _corner_numpy(R, t, time_of_row, p_board, uv, K):
+    """The engine's numpy path for corners: move the points, measure, then the left Jacobian."""
+    q = {"p_board": _geometry.transform(R[time_of_row], t[time_of_row], p_board)}
+    with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
+        r, J_q, J_par, valid = camera_corner.measure(q, {"uv": uv}, {"intrinsics": K})
+        J_left = _geometry.left_jacobian(q, J_q)
+    J_left[~valid] = 0.0  # measure zeroes J_P there; a NaN point would still spread through q
+    return r, J_left, J_par["intrinsics"], valid
+
+
+@pytest.mark.parametrize("seed", (0, 1, 2))
+def test_camera_corner_kernel_equals_numpy(seed):
+    """camera_corner.measure_chain against measure on a distorted camera's views, with corners
+    behind the camera, at its centre, NaN and inf points and detections, and intrinsics that
+    are not finite."""
+    R_rows, t_rows, p_board, rng = camera_scene(seed)
+    n_corners = len(p_board) // N_CAMERA_VIEWS
+    R, t = R_rows[::n_corners].copy(), t_rows[::n_corners].copy()  # one pose a view
+    time_of_row = np.repeat(np.arange(N_CAMERA_VIEWS), n_corners)
+    p_board = p_board.copy()
+    q = _geometry.transform(R[time_of_row], t[time_of_row], p_board)
+    uv = camera_corner.project(R[time_of_row], t[time_of_row], p_board, K_CAMERA)
+    uv = uv + rng.normal(size=uv.shape)
+    # corner 3 behind the camera, corner 5 at its centre (Z = 0), then NaN / inf inputs
+    for i, z in ((3, -0.2), (5, 0.0)):
+        k = time_of_row[i]
+        p_board[i] = R[k].T @ (np.array([q[i, 0], q[i, 1], z]) - t[k])
+    p_board[7, 1] = np.nan
+    p_board[9, 2] = np.inf
+    uv[11, 0] = np.nan
+    bad_K = K_CAMERA.copy()
+    bad_K[5] = np.nan
+    for K in (K_CAMERA, bad_K):
+        ref = _corner_numpy(R, t, time_of_row, p_board, uv, K)
+        r, J_left, J_par, valid = camera_corner.measure_chain(
+            R, t, time_of_row, {"p_board": p_board, "uv": uv}, {"intrinsics": K})
+        np.testing.assert_array_equal(valid, ref[3])
+        for got, want, what in ((r, ref[0], "r"), (J_left, ref[1], "J_left"),
+                                (J_par["intrinsics"], ref[2], "J_K")):
+            _close(got, want, f"camera_corner {what}")
+        r_only, none, no_par, valid_only = camera_corner.measure_chain(
+            R, t, time_of_row, {"p_board": p_board, "uv": uv}, {"intrinsics": K},
+            want_jacobian=False)
+        assert none is None and no_par == {}
+        np.testing.assert_array_equal(r_only, r)
+        np.testing.assert_array_equal(valid_only, valid)
+    assert (~valid).all()  # the intrinsics are not finite
+    assert list(np.flatnonzero(~ref[3])) == list(range(len(uv)))
+    ref_valid = _corner_numpy(R, t, time_of_row, p_board, uv, K_CAMERA)[3]
+    assert list(np.flatnonzero(~ref_valid)) == [3, 5, 7, 9, 11]
+    one = camera_corner.measure_chain(R[0], t[0], None, {"p_board": p_board, "uv": uv},
+                                      {"intrinsics": K_CAMERA})  # one pose for every row
+    ref = _corner_numpy(R[:1], t[:1], np.zeros(len(uv), int), p_board, uv, K_CAMERA)
+    np.testing.assert_array_equal(one[3], ref[3])
+    for k, what in ((0, "r"), (1, "J_left")):
+        _close(one[k], ref[k], f"camera_corner one pose {what}")
+
+
 @pytest.mark.parametrize("seed", (0, 1, 2))
 def test_pose_loop_kernel_equals_numpy(seed):
     rng = np.random.default_rng(seed)
@@ -170,13 +228,13 @@ def _both_ways(monkeypatch, fn):
     return with_kernels, fn()
 
 
-@pytest.mark.parametrize("rig", ["zphantom_tracked", "robotic_us", "tracker_robot"])
+@pytest.mark.parametrize("rig", ["zphantom_tracked", "robotic_us", "tracker_robot", "handeye"])
 def test_engine_with_kernels_equals_engine_without(tmp_path, monkeypatch, rig):
     """The reference walk (with the stream-noise Jacobian) and the solver's merged walk, at a
     point away from the truth, after the stream samples moved."""
     simulate(rig, tmp_path, seed=3)
     problem = Problem(load_dataset(tmp_path))
-    assert {g.kind for g in problem.groups} & {"us_wire", "loop"}
+    assert {g.kind for g in problem.groups} & {"us_wire", "loop", "corner"}
     rng = np.random.default_rng(5)
     x = moved_start(problem, rng)
     problem.stream_delta = {i: rng.normal(size=(len(problem.graph.edge(i).stream.t), 6)) * 1e-3
@@ -197,8 +255,9 @@ def test_engine_with_kernels_equals_engine_without(tmp_path, monkeypatch, rig):
         _close(merged_k[k], merged_n[k], f"{rig} residuals {what}", ENGINE_ATOL)
 
 
-def test_solve_with_kernels_equals_solve_without(tmp_path, monkeypatch):
-    simulate("zphantom_tracked", tmp_path, seed=2)
+@pytest.mark.parametrize("rig", ["zphantom_tracked", "handeye"])
+def test_solve_with_kernels_equals_solve_without(tmp_path, monkeypatch, rig):
+    simulate(rig, tmp_path, seed=2)
     ds = load_dataset(tmp_path)
     with_kernels, without = _both_ways(monkeypatch, lambda: calibrate(ds))
     assert with_kernels.problem.n_residuals >= 1000
