@@ -222,7 +222,7 @@ class NoiseModel:
         """{block size: L^-1 (nb, d, d)} with L L^T = Sigma_b (see block_factors); by the
         compiled kernel (``cholesky_inverse``) where the blocks hold at least
         ``factors._kernels.MIN_RESIDUALS`` residuals."""
-        def inverse(S):
+        def inverse(S, compiled):
             if compiled:
                 Linv, ok = cholesky_inverse(S)
                 if ok.all():
@@ -233,7 +233,9 @@ class NoiseModel:
         for d, idx in self.blocks.items():
             compiled = self.p.kernels and _kernels.use_for(idx.size)
             out[d] = np.concatenate(map_ordered(
-                lambda c, idx=idx: inverse(self._block_cov(Jd, idx[c])), _chunks(len(idx))))
+                lambda c, idx=idx, compiled=compiled: inverse(self._block_cov(Jd, idx[c]),
+                                                              compiled),
+                _chunks(len(idx))))
         return out
 
     def block_factors(self, Jd):

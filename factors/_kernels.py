@@ -8,7 +8,8 @@ kernel's call.
 
 Measured (2-core VM, numba 0.68): importing numba costs about 0.26 s and the first cached
 kernel of a process about 0.35 s more (numba's code generator starts), a further kernel about
-3 ms. Compiling one the first time ever takes 0.9-1.5 s; the machine code is then cached in
+3 ms. Compiling one the first time ever takes 0.9-1.5 s (all of a 3,000-frame solve's: about
+3-4 s, ``factorcal bench``'s cold table); the machine code is then cached in
 ``__pycache__`` beside the factor's source (numba's ``cache=True``; numba falls back to the
 user's cache folder where that one is read-only), so a user's second process loads it instead.
 In the 3,000-frame solve of ``factorcal bench`` (54,000 wire and 18,180 loop residuals) they
@@ -18,9 +19,9 @@ So a process takes them where they pay (``for_problem``, decided once per proble
 second problem with a large group on (a robot loop re-solving after each pose, ``validate
 --blocks``, the bench), or at once for a problem of ``LOAD_AT_RESIDUALS`` residuals, whose one
 solve repays the load. A one-off ``factorcal calibrate`` of 3,000 frames stays on numpy (in the
-whole job the kernels had cost 0.47 s more than they saved). ``FACTORCAL_KERNELS=1`` takes them
-for every large group from the first problem on, ``FACTORCAL_KERNELS=0`` (or a missing numba)
-never.
+whole job the kernels had cost 0.47 s more than they saved). ``FACTORCAL_KERNELS=1`` (or yes, on,
+true) takes them for every large group from the first problem on, ``FACTORCAL_KERNELS=0`` (or
+no, off, false; or a missing numba) never; unset or any other value: the rule above.
 """
 
 from __future__ import annotations
