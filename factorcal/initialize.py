@@ -598,19 +598,24 @@ def view_median_errors(obj, img, R, t, Kmat, dist):
     """Each view's median reprojection error (px) at T_camera_board = (R[k], t[k]): the median
     over its corners of ``_reprojection`` (a corner behind the camera counts BEHIND_CAMERA px,
     and so does one within camera_corner.MIN_DEPTH_M in front of it), for every view (each
-    with at least one corner) in one pass. The projection is
-    OpenCV's 5-coefficient model as factors.camera_corner writes it (cv2.projectPoints' to
-    rounding), the medians numpy's (the mean of the two middle errors of an even count; NaN
-    where a view has a NaN error). One projectPoints and median per view and candidate had
-    taken 1 s of a 1,000-view hand-eye start."""
+    with at least one corner) in one pass. The projection is OpenCV's model with at most 5
+    distortion coefficients (k1, k2, p1, p2, k3) as factors.camera_corner writes it
+    (cv2.projectPoints' to rounding), the medians numpy's (the mean of the two middle errors of
+    an even count; NaN where a view has a NaN error). One projectPoints and median per view
+    and candidate had taken 1 s of a 1,000-view hand-eye start."""
     from factorcal.factors import camera_corner
 
     counts = np.array([len(o) for o in obj])
     view_of = np.repeat(np.arange(len(obj)), counts)
     P = np.einsum("nij,nj->ni", np.asarray(R, float)[view_of], np.concatenate(obj)) \
         + np.asarray(t, float)[view_of]
-    K = np.r_[Kmat[0, 0], Kmat[1, 1], Kmat[0, 2], Kmat[1, 2],
-              np.zeros(5) if dist is None else np.resize(np.asarray(dist, float).ravel(), 5)]
+    coeffs = np.zeros(5)
+    if dist is not None:
+        d = np.asarray(dist, float).ravel()
+        if len(d) > 5:
+            raise ValueError(f"view_median_errors: at most 5 distortion coefficients, got {len(d)}")
+        coeffs[:len(d)] = d
+    K = np.r_[Kmat[0, 0], Kmat[1, 1], Kmat[0, 2], Kmat[1, 2], coeffs]
     uv = camera_corner._project(P, K, want_jacobians=False)[0]
     e = np.linalg.norm(uv - np.concatenate(img), axis=1)
     if not np.isfinite(K).all():

@@ -10,9 +10,10 @@ into the sensor frame (``factors._geometry``); the pose loop measures a whole cy
 
 A factor may also give a compiled kernel of its rows (``factors._kernels``: numba, used for groups
 of at least ``MIN_RESIDUALS`` residuals): ``measure_chain`` for a point factor without point
-parameters (us_wire, camera_corner: the chain's pose per time, the residual and the left Jacobian
-in one pass), ``measure_pose_compiled`` for the pose loop. The numpy formulas stay the reference they are tested
-against (tests/test_kernels.py).
+parameters (us_wire, camera_corner: the chain's pose per time, the residual and the left
+Jacobian in one pass), ``measure_pose_compiled`` for the pose loop. The numpy formulas stay the
+reference they are tested against (tests/test_kernels.py). The point-parameter factors have
+none: their groups hold one row a frame (a 3,000-frame cross-wire sweep: 9,000 residuals).
 """
 
 from factorcal.factors import camera_corner, point_pair, pose_loop, us_point, us_sphere, us_wire
