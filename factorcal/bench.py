@@ -830,7 +830,7 @@ def cold_start(workdir: Path, n: int) -> dict:
 
 def cold_table(row: dict) -> list[str]:
     def solve(key, k):
-        took = row.get("kernels", [False] * 3)[k]
+        took = row["kernels"][k]
         return f"{row[key]:.2f} s ({'kernels' if took else 'numpy'})"
 
     return [f"Cold and warm, {row['frames']:,} frames in a new process: imports "
