@@ -28,6 +28,8 @@ from __future__ import annotations
 
 import os
 
+import numpy as np
+
 #: groups with fewer residuals stay on numpy (see the module docstring)
 MIN_RESIDUALS = 10_000
 #: a problem with this many residuals takes the kernels from its first solve on: one solve
@@ -96,3 +98,12 @@ class compiled:
             self._kernel = _STATE["numba"].njit(cache=True, nogil=True)(self.py)
         return self._kernel(*args)
 
+
+def chain_args(R, t, time_of_row, n: int):
+    """A ``measure_chain``'s chain as its kernel reads it: R (nu, 3, 3), t (nu, 3) and
+    time_of_row (n,), C-contiguous float / intp; one pose (R (3, 3), t (3,)) for every row of
+    n as nu = 1."""
+    if np.ndim(R) == 2:
+        R, t, time_of_row = np.asarray(R)[None], np.asarray(t)[None], np.zeros(n, np.intp)
+    return (np.ascontiguousarray(R, dtype=float), np.ascontiguousarray(t, dtype=float),
+            np.ascontiguousarray(time_of_row, dtype=np.intp))

@@ -254,17 +254,14 @@ def measure_chain(R: np.ndarray, t: np.ndarray, time_of_row: np.ndarray, data: d
     without Jacobians), valid (n,)."""
     p, uv = (np.ascontiguousarray(data[k], dtype=float) for k in ("p_board", "uv"))
     n = len(uv)
-    if np.ndim(R) == 2:
-        R, t, time_of_row = np.asarray(R)[None], np.asarray(t)[None], np.zeros(n, np.intp)
     K = np.ascontiguousarray(params["intrinsics"], dtype=float).reshape(INTRINSICS_DIM)
     r = np.empty((n, RESIDUAL_DIM))
     valid = np.empty(n, bool)
     rows = n if want_jacobian else 0
     J_left = np.empty((rows, RESIDUAL_DIM, 6))
     J_K = np.empty((rows, RESIDUAL_DIM, INTRINSICS_DIM))
-    _rows(np.ascontiguousarray(R, dtype=float), np.ascontiguousarray(t, dtype=float),
-          np.ascontiguousarray(time_of_row, dtype=np.intp), p, uv, K,
-          bool(np.all(np.isfinite(K))), bool(want_jacobian), r, J_left, J_K, valid)
+    _rows(*_kernels.chain_args(R, t, time_of_row, n), p, uv, K, bool(np.all(np.isfinite(K))),
+          bool(want_jacobian), r, J_left, J_K, valid)
     if not want_jacobian:
         return r, None, {}, valid
     return r, J_left, {"intrinsics": J_K}, valid

@@ -220,15 +220,12 @@ def measure_chain(R: np.ndarray, t: np.ndarray, time_of_row: np.ndarray, data: d
     without Jacobians), valid (n,)."""
     a, b, uv = (np.ascontiguousarray(data[k], dtype=float) for k in ("a", "b", "uv"))
     n = len(uv)
-    if np.ndim(R) == 2:
-        R, t, time_of_row = np.asarray(R)[None], np.asarray(t)[None], np.zeros(n, np.intp)
     usable, s_u, s_v = _geometry.usable_spacing(params["spacing"])
     r = np.empty((n, RESIDUAL_DIM))
     valid = np.empty(n, bool)
     shape = (n, RESIDUAL_DIM, 6) if want_jacobian else (0, RESIDUAL_DIM, 6)
     J_left, J_spacing = np.empty(shape), np.empty(shape[:2] + (2,))
-    _rows(np.ascontiguousarray(R, dtype=float), np.ascontiguousarray(t, dtype=float),
-          np.ascontiguousarray(time_of_row, dtype=np.intp), a, b, uv, float(s_u), float(s_v),
+    _rows(*_kernels.chain_args(R, t, time_of_row, n), a, b, uv, float(s_u), float(s_v),
           bool(usable), bool(want_jacobian), r, J_left, J_spacing, valid)
     if not want_jacobian:
         return r, None, {}, valid
