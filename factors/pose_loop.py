@@ -129,6 +129,7 @@ def _rows(R, t, want_jacobian, r, J, valid):  # pragma: no cover - compiled by n
     A = np.empty((3, 3))
     Q = np.empty((3, 3))
     AQ = np.empty((3, 3))
+    u = np.empty(3)
     for i in range(R.shape[0]):
         total = t[i, 0] + t[i, 1] + t[i, 2]
         for j in range(3):
@@ -183,7 +184,6 @@ def _rows(R, t, want_jacobian, r, J, valid):  # pragma: no cover - compiled by n
         for a in range(3):
             for b in range(3):
                 WW[a, b] = W[a, 0] * W[0, b] + W[a, 1] * W[1, b] + W[a, 2] * W[2, b]
-        u = np.empty(3)
         for a in range(3):
             acc = 0.0
             for b in range(3):
@@ -265,4 +265,3 @@ def measure_pose_compiled(R: np.ndarray, t: np.ndarray, want_jacobian: bool = Tr
     valid = np.empty(n, bool)
     _rows(R, t, bool(want_jacobian), r, J, valid)
     return r, (J if want_jacobian else None), valid
-
