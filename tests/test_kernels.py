@@ -1,11 +1,12 @@
 """The compiled row kernels (factors._kernels) against the numpy formulas they replace.
 
 Each kernel is held to its factor's numpy reference row by row (values, Jacobians, validity),
-on realistic rows, on the degenerate ones (parallel wires, NaN and inf inputs, a spacing that
-is no scanner's) and, for the pose loop, at every angle regime of SO(3)'s log (series near 0,
-the near-pi branch, exactly pi); then the engine with kernels against the engine without, and
-a whole solve: the issue's bar, the same estimates to 1e-9 relative, the same covariances to
-1e-6.
+on realistic rows, on the degenerate ones (parallel wires, corners behind the camera, NaN and
+inf inputs, a spacing that is no scanner's, intrinsics that are not finite) and, for the pose
+loop, at every angle regime of SO(3)'s log (series near 0, the near-pi branch, exactly pi);
+the noise blocks' Cholesky kernel to numpy's factor and inverse; then the engine with kernels
+against the engine without, and whole solves: the issue's bar, the same estimates to 1e-9
+relative, the same covariances to 1e-6.
 """
 
 from __future__ import annotations
@@ -39,14 +40,21 @@ def _close(got, ref, what, atol=KERNEL_ATOL):
     assert err < atol, f"{what}: {err:.2e}"
 
 
-def _wire_numpy(R, t, time_of_row, a, b, uv, spacing):
-    """The engine's numpy path: move the points, measure, then the left Jacobian."""
-    q = {"a": _geometry.transform(R[time_of_row], t[time_of_row], a),
-         "b": _geometry.transform(R[time_of_row], t[time_of_row], b)}
-    with np.errstate(invalid="ignore", over="ignore"):
-        r, J_q, J_par, valid = us_wire.measure(q, {"uv": uv}, {"spacing": spacing})
+def _numpy_path(mod, R, t, time_of_row, data, params):
+    """The engine's numpy path for a point factor ``mod``: move its target points by the chain
+    of each row's time, measure, then the left Jacobian: r, J_left, J_par, valid."""
+    q = {name: _geometry.transform(R[time_of_row], t[time_of_row], data[name])
+         for name in mod.TARGET_POINTS}
+    with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
+        r, J_q, J_par, valid = mod.measure(q, data, params)
         J_left = _geometry.left_jacobian(q, J_q)
     J_left[~valid] = 0.0  # measure zeroes J_q there; a NaN point would still spread through q
+    return r, J_left, J_par, valid
+
+
+def _wire_numpy(R, t, time_of_row, a, b, uv, spacing):
+    r, J_left, J_par, valid = _numpy_path(us_wire, R, t, time_of_row,
+                                          {"a": a, "b": b, "uv": uv}, {"spacing": spacing})
     return r, J_left, J_par["spacing"], valid
 
 
@@ -100,12 +108,8 @@ def test_us_wire_kernel_one_pose_for_all_rows():
 
 
 def _corner_numpy(R, t, time_of_row, p_board, uv, K):
-    """The engine's numpy path for corners: move the points, measure, then the left Jacobian."""
-    q = {"p_board": _geometry.transform(R[time_of_row], t[time_of_row], p_board)}
-    with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
-        r, J_q, J_par, valid = camera_corner.measure(q, {"uv": uv}, {"intrinsics": K})
-        J_left = _geometry.left_jacobian(q, J_q)
-    J_left[~valid] = 0.0  # measure zeroes J_P there; a NaN point would still spread through q
+    r, J_left, J_par, valid = _numpy_path(camera_corner, R, t, time_of_row,
+                                          {"p_board": p_board, "uv": uv}, {"intrinsics": K})
     return r, J_left, J_par["intrinsics"], valid
 
 
