@@ -716,43 +716,71 @@ def labelling_fit(lines: np.ndarray, geometry: WireGeometry) -> dict:
     fitted so that every labelled echo lies on its wire, ``P_j (p(u_j, v_j) - a_j) = 0`` (two
     equations a wire, linear least squares), and its RMS distance from the wires is returned
     in pixels of the fitted spacing ``sqrt(|c1| |c2|)``: a dict labelling -> px (NaN when the
-    frame cannot tell: fewer than 2 patterns, or a degenerate fit)."""
-    n = len(lines)
-    J = 3 * n
+    frame cannot tell: fewer than 2 patterns, or a degenerate fit). One frame of
+    :func:`labelling_fits`."""
+    row = labelling_fits(np.asarray(lines, dtype=float)[None], geometry)[0]
+    return {lab: float(x) for lab, x in zip(LABELLINGS, row)}
+
+
+def labelling_fits(lines: np.ndarray, geometry: WireGeometry) -> np.ndarray:
+    """:func:`labelling_fit` of F frames at once: ``lines`` (F, n, 3, 2) -> (F, 4) px, the
+    columns in the order of :data:`LABELLINGS`. One batched solve of the 4 F normal equations
+    (9 x 9): a recording's 3,000 frames in 85-120 ms, where one call a frame spent 0.4 ms a
+    frame (1.2 s) in numpy's small-array overheads."""
+    L = np.asarray(lines, dtype=float)
+    F, n = L.shape[0], L.shape[1]
+    J, H = 3 * n, len(LABELLINGS)
     if geometry.n_wires != J:
         raise ValueError(f"{J} echoes to label, but {geometry.n_wires} wires")
-    if 2 * J <= 9:  # one N: the map is not determined
-        return {lab: float("nan") for lab in LABELLINGS}
-    Q = np.stack([arranged(lines, lab) for lab in LABELLINGS])  # (4, J, 2)
-    m = Q[0].mean(axis=0)
-    s = float(Q[0].std()) or 1.0
-    w = np.concatenate([(Q - m) / s, np.ones((len(LABELLINGS), J, 1))], axis=2)  # (4, J, 3)
+    if F == 0 or 2 * J <= 9:  # one N: the map is not determined
+        return np.full((F, H), np.nan)
+    # each labelling's echoes in wire order (arranged(), along the frames' axis)
+    Q = np.stack([(L if po == "top_to_bottom" else L[:, ::-1])[
+        :, :, slice(None) if wo == "left_to_right" else slice(None, None, -1)].reshape(F, J, 2)
+        for po, wo in LABELLINGS], axis=1)  # (F, 4, J, 2)
+    m = Q[:, 0].mean(axis=1)  # (F, 2)
+    s = Q[:, 0].std(axis=(1, 2))
+    s[s == 0] = 1.0
+    w = np.concatenate([(Q - m[:, None, None]) / s[:, None, None, None],
+                        np.ones((F, H, J, 1))], axis=3)  # (F, 4, J, 3)
     Pa = np.einsum("jkl,jl->jk", geometry.P, geometry.a)
-    # N_h = sum_j (w_hj w_hj^T) kron P_j, all four labellings at once (P_j symmetric)
-    ww = w[:, :, :, None] * w[:, :, None, :]  # (4, J, 3, 3)
-    N = np.tensordot(ww.transpose(0, 2, 3, 1).reshape(-1, J),
-                     geometry.P.reshape(J, 9), axes=1)  # (4 * 9, 9): (h, a, b), (k, l)
-    N = N.reshape(len(LABELLINGS), 3, 3, 3, 3).transpose(0, 1, 3, 2, 4).reshape(-1, 9, 9)
-    r = np.einsum("hja,jk->hak", w, Pa).reshape(-1, 9)
+    # N_fh = sum_j (w_fhj w_fhj^T) kron P_j, every frame and labelling at once (P_j symmetric)
+    ww = w[..., :, None] * w[..., None, :]  # (F, 4, J, 3, 3)
+    N = np.tensordot(ww.transpose(0, 1, 3, 4, 2).reshape(-1, J),
+                     geometry.P.reshape(J, 9), axes=1)  # (F * 4 * 9, 9): (f, h, a, b), (k, l)
+    N = N.reshape(F * H, 3, 3, 3, 3).transpose(0, 1, 3, 2, 4).reshape(-1, 9, 9)
+    r = np.einsum("fhja,jk->fhak", w, Pa).reshape(-1, 9)
     try:
         Z = np.linalg.solve(N, r[..., None])[..., 0]
-        solved = np.ones(len(LABELLINGS), bool)
-    except np.linalg.LinAlgError:  # one labelling's fit is degenerate: each on its own
-        Z, solved = np.zeros((len(LABELLINGS), 9)), np.zeros(len(LABELLINGS), bool)
-        for h in range(len(LABELLINGS)):
+        solved = np.ones(F * H, bool)
+    except np.linalg.LinAlgError:  # a degenerate fit in the batch: each on its own
+        Z, solved = np.zeros((F * H, 9)), np.zeros(F * H, bool)
+        for i in range(F * H):
             try:
-                Z[h], solved[h] = np.linalg.solve(N[h], r[h]), True
+                Z[i], solved[i] = np.linalg.solve(N[i], r[i]), True
             except np.linalg.LinAlgError:
                 pass
-    C = Z.reshape(-1, 3, 3)  # rows: c1 s, c2 s, t (in the normalised pixels)
-    e = np.einsum("jkl,hjl->hjk", geometry.P, w @ C - geometry.a)
-    spacing = np.sqrt(np.linalg.norm(C[:, 0], axis=1) * np.linalg.norm(C[:, 1], axis=1)) / s
-    rms = np.sqrt(np.sum(e * e, axis=(1, 2)) / J)
-    out = {}
-    for h, lab in enumerate(LABELLINGS):
-        ok = solved[h] and spacing[h] > 0 and np.isfinite(rms[h])
-        out[lab] = float(rms[h] / spacing[h]) if ok else float("nan")
-    return out
+    C = Z.reshape(F, H, 3, 3)  # rows: c1 s, c2 s, t (in the normalised pixels)
+    e = np.einsum("jkl,fhjl->fhjk", geometry.P, w @ C - geometry.a)
+    spacing = np.sqrt(np.linalg.norm(C[:, :, 0], axis=2)
+                      * np.linalg.norm(C[:, :, 1], axis=2)) / s[:, None]
+    rms = np.sqrt(np.sum(e * e, axis=(2, 3)) / J)
+    ok = solved.reshape(F, H) & (spacing > 0) & np.isfinite(rms)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(ok, rms / np.where(ok, spacing, 1.0), np.nan)
+
+
+def fit_labellings(dets: list, geometry: WireGeometry | None) -> None:
+    """Set ``fits`` (:func:`labelling_fit`) of every detection with lines, by one
+    :func:`labelling_fits` over them all (nothing without a ``geometry``)."""
+    if geometry is None:
+        return
+    with_lines = [d for d in dets if d.lines is not None]
+    if not with_lines:
+        return
+    fits = labelling_fits(np.stack([d.lines for d in with_lines]), geometry)
+    for d, row in zip(with_lines, fits.tolist()):
+        d.fits = dict(zip(LABELLINGS, row))
 
 
 def _candidates(p: dict) -> list[tuple]:
@@ -1191,8 +1219,9 @@ def detect_sequence(sequence, config=None, params: dict | None = None, *,
     use = _usable(seq)
     frames = np.flatnonzero(use)
     t0 = time.perf_counter()
-    dets = map_frames(lambda k: detect_frame_lines(seq.images[k], n_patterns, p, geometry),
+    dets = map_frames(lambda k: detect_frame_lines(seq.images[k], n_patterns, p, None),
                       frames, "detect", "frame", progress)
+    fit_labellings(dets, geometry)  # all frames in one batch (not one call a frame)
     dt = time.perf_counter() - t0
     times = [float(seq.timestamps[k]) for k in frames]
     labels = label_sequence(dets, p, where=where, choose_by_tracking=choose_by_tracking)
@@ -1222,7 +1251,9 @@ def detect_sequence(sequence, config=None, params: dict | None = None, *,
 
 def detect_frame_lines(image, n_patterns: int, params: dict | None, geometry) -> FrameDetection:
     """One frame's N lines and, with the phantom's ``geometry`` (:func:`wire_geometry`), their
-    labelling fits, unlabelled: :func:`label_sequence` labels the recording's frames together."""
+    labelling fits, unlabelled: :func:`label_sequence` labels the recording's frames together.
+    A recording's frames are detected with ``geometry`` None and fitted together by
+    :func:`fit_labellings`."""
     p = _params(_orders_default(params, geometry))
     det = _detect_lines(image, n_patterns, p)
     if det.lines is not None and geometry is not None:

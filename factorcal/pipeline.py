@@ -218,8 +218,8 @@ def detect_wires_observation(job: DetectionJob) -> dict:
 
     from .dataset import load_dataset
     from .detect_board import read_grey
-    from .detect_wires import (LABELLINGS, arranged, detect_frame_lines, label_sequence,
-                               tracking_chooser, wire_geometry)
+    from .detect_wires import (LABELLINGS, arranged, detect_frame_lines, fit_labellings,
+                               label_sequence, tracking_chooser, wire_geometry)
 
     wires = job.target.get("wires") or []
     n_wires = len(wires)
@@ -230,8 +230,9 @@ def detect_wires_observation(job: DetectionJob) -> dict:
     geometry = wire_geometry(np.asarray(wires, dtype=float))
     frames = png_frames(job.images)
     dets = map_frames(lambda f: detect_frame_lines(read_grey(f[1]), n_wires // 3, settings,
-                                                   geometry),
+                                                   None),
                       frames, "detect wires", "frame", job.progress)
+    fit_labellings(dets, geometry)  # the frames' labelling fits in one batch
 
     def load():  # the tracking's poses and the target's wires: only those are read from it
         # the observation must exist to load, so a placeholder of the first frame with lines

@@ -15,8 +15,9 @@ import yaml
 from factorcal.cli import main
 from factorcal.dataset import load_dataset
 from factorcal.errors import InputError
-from factorcal.detect_wires import (LABELLINGS, _blur_u8, detect_frame, detect_sequence,
-                                    find_echoes, find_echoes_reference, labelling_fit,
+from factorcal.detect_wires import (LABELLINGS, _blur_u8, arranged, detect_frame,
+                                    detect_sequence, find_echoes, find_echoes_reference,
+                                    fit_labellings, labelling_fit, labelling_fits,
                                     order_percentiles, wire_geometry, write_observations)
 from factorcal.plus import import_plus, read_config, read_sequence
 
@@ -224,6 +225,75 @@ def test_labelling_fit_finds_the_labelling_of_an_asymmetric_phantom():
                 assert all(f < 1e-6 for f in fits.values()), fits
             else:
                 assert sorted(fits.values())[1] > 10.0, fits
+
+
+def _labelling_fit_lstsq(lines, wires):
+    """labelling_fit by its definition, as its own least squares: the affine map from the
+    normalised pixels whose columns are found from the residual's response to each of its 9
+    entries, solved by SVD (np.linalg.lstsq), its RMS in pixels of the fitted spacing."""
+    geometry = wire_geometry(wires)
+    out = []
+    for lab in LABELLINGS:
+        q = arranged(lines, lab)
+        m, s = q.mean(axis=0), q.std()
+        w = np.column_stack([(q - m) / s, np.ones(len(q))])
+
+        def residual(C):
+            return np.einsum("jkl,jl->jk", geometry.P, w @ C - geometry.a).ravel()
+
+        A = np.column_stack([residual(np.eye(9)[k].reshape(3, 3)) - residual(np.zeros((3, 3)))
+                             for k in range(9)])
+        C = np.linalg.lstsq(A, -residual(np.zeros((3, 3))), rcond=None)[0].reshape(3, 3)
+        rms = np.sqrt(np.sum(residual(C) ** 2) / len(q))
+        out.append(rms / (np.sqrt(np.linalg.norm(C[0]) * np.linalg.norm(C[1])) / s))
+    return np.array(out)
+
+
+def test_labelling_fits_of_a_batch_are_each_frames_least_squares_fit():
+    """The batched normal equations give each frame the fit its own least squares gives (frames
+    of random image planes through fCal 2.0's wires, with 0.3 px noise so that no fit is
+    exact), a degenerate frame (every echo at one pixel) gives NaN without touching its
+    neighbours, and fit_labellings hands each detection its own row."""
+    from types import SimpleNamespace
+
+    from scipy.spatial.transform import Rotation
+
+    wires = np.array([[[30, 0, 20], [30, 40, 20]], [[55, 0, 20], [35, 40, 20]],
+                      [[60, 0, 20], [60, 40, 20]], [[30, 0, 10], [30, 40, 10]],
+                      [[35, 0, 10], [55, 40, 10]], [[60, 0, 10], [60, 40, 10]],
+                      [[35, 0, 0], [35, 40, 0]], [[55, 0, 0], [40, 40, 0]],
+                      [[60, 0, 0], [60, 40, 0]]], float)
+    R0 = np.column_stack([[1, 0, 0], [0, 0, -1], [0, 1, 0]]).astype(float)
+    rng = np.random.default_rng(11)
+    spacing = np.array([0.078, 0.075])
+    frames = []
+    for _ in range(7):
+        R = R0 @ Rotation.from_rotvec(rng.normal(size=3) * 0.1).as_matrix()
+        t = (wires.reshape(-1, 3).mean(axis=0) + [0.0, rng.uniform(-8, 8), 0.0]
+             - R @ np.r_[400 * spacing[0], 300 * spacing[1], 0.0])
+        lines = _plane_cut(wires, R, t, spacing).reshape(3, 3, 2) + rng.normal(0, 0.3, (3, 3, 2))
+        lines = lines[np.argsort(lines[:, :, 1].mean(axis=1))]
+        frames.append(np.array([ln[np.argsort(ln[:, 0])] for ln in lines]))
+    frames.insert(3, np.full((3, 3, 2), 100.0))
+    batch = labelling_fits(np.stack(frames), wire_geometry(wires))
+    assert batch.shape == (8, 4)
+    assert np.isnan(batch[3]).all()
+    for i, lines in enumerate(frames):
+        if i == 3:
+            continue
+        assert batch[i] == pytest.approx(_labelling_fit_lstsq(lines, wires), rel=1e-9)
+        single = labelling_fit(lines, wire_geometry(wires))
+        assert list(single.values()) == pytest.approx(batch[i], rel=1e-12)
+        assert batch[i].min() > 0.05  # the noise: no fit is exact, so a swap would show
+    dets = [SimpleNamespace(lines=None if i == 1 else ln, fits=None)
+            for i, ln in enumerate(frames)]
+    fit_labellings(dets, wire_geometry(wires))
+    assert dets[1].fits is None
+    rows = [d.fits for d in dets if d.lines is not None and d is not dets[3]]
+    expect = [batch[i] for i in range(8) if i not in (1, 3)]
+    for got, want in zip(rows, expect):
+        assert list(got) == list(LABELLINGS)
+        assert list(got.values()) == pytest.approx(want, rel=1e-12)
 
 
 #: The windows' echoes are the whole frame's to this (px; relative for strengths and peaks):
