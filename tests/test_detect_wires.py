@@ -177,6 +177,17 @@ def test_a_stated_order_the_geometry_contradicts_is_refused(tmp_path, recordings
     assert yaml.safe_load((out / "dataset.yaml").read_text())["observations"] == []
 
 
+#: fCal 2.0's nine wires (PLUS's config geometry, mm): three N patterns at z = 20, 10, 0.
+FCAL_2_WIRES = np.array([[[30, 0, 20], [30, 40, 20]], [[55, 0, 20], [35, 40, 20]],
+                         [[60, 0, 20], [60, 40, 20]], [[30, 0, 10], [30, 40, 10]],
+                         [[35, 0, 10], [55, 40, 10]], [[60, 0, 10], [60, 40, 10]],
+                         [[35, 0, 0], [35, 40, 0]], [[55, 0, 0], [40, 40, 0]],
+                         [[60, 0, 0], [60, 40, 0]]], float)
+#: An image plane's axes in fCal's frame: image x along the phantom's x, rows down its -z
+#: (pattern 0, z = 20, on top); the tests tilt it.
+FCAL_IMAGE_AXES = np.column_stack([[1, 0, 0], [0, 0, -1], [0, 1, 0]]).astype(float)
+
+
 def _plane_cut(wires, R, t, spacing):
     """Pixels where the image plane ``p = R [s_u u, s_v v, 0] + t`` cuts each wire."""
     pts = []
@@ -193,13 +204,8 @@ def test_labelling_fit_finds_the_labelling_of_an_asymmetric_phantom():
     002's Z phantom (each N centred on one axis, the layers mirrored in depth) all four fit."""
     from factorcal.datasets.rigs import zphantom_wires_mm
 
-    fcal = np.array([[[30, 0, 20], [30, 40, 20]], [[55, 0, 20], [35, 40, 20]],
-                     [[60, 0, 20], [60, 40, 20]], [[30, 0, 10], [30, 40, 10]],
-                     [[35, 0, 10], [55, 40, 10]], [[60, 0, 10], [60, 40, 10]],
-                     [[35, 0, 0], [35, 40, 0]], [[55, 0, 0], [40, 40, 0]],
-                     [[60, 0, 0], [60, 40, 0]]], float)
-    # image x along the phantom's x, rows down its -z (pattern 0, z = 20, on top), tilted
-    R0 = np.column_stack([[1, 0, 0], [0, 0, -1], [0, 1, 0]]).astype(float)
+    fcal = FCAL_2_WIRES
+    R0 = FCAL_IMAGE_AXES
     rng = np.random.default_rng(4)
     spacing = np.array([0.078, 0.075])
     for phantom, symmetric in ((fcal, False), (zphantom_wires_mm(), True)):
@@ -258,12 +264,7 @@ def test_labelling_fits_of_a_batch_are_each_frames_least_squares_fit():
 
     from scipy.spatial.transform import Rotation
 
-    wires = np.array([[[30, 0, 20], [30, 40, 20]], [[55, 0, 20], [35, 40, 20]],
-                      [[60, 0, 20], [60, 40, 20]], [[30, 0, 10], [30, 40, 10]],
-                      [[35, 0, 10], [55, 40, 10]], [[60, 0, 10], [60, 40, 10]],
-                      [[35, 0, 0], [35, 40, 0]], [[55, 0, 0], [40, 40, 0]],
-                      [[60, 0, 0], [60, 40, 0]]], float)
-    R0 = np.column_stack([[1, 0, 0], [0, 0, -1], [0, 1, 0]]).astype(float)
+    wires, R0 = FCAL_2_WIRES, FCAL_IMAGE_AXES
     rng = np.random.default_rng(11)
     spacing = np.array([0.078, 0.075])
     frames = []
