@@ -565,7 +565,7 @@ def _windows(blocks: np.ndarray, H: int, W: int, grow: int) -> list[tuple[int, i
     _, glab = cv2.connectedComponents(grid, connectivity=8)
     g = glab[gy, gx]
     order = np.argsort(g, kind="stable")
-    starts = np.flatnonzero(np.r_[True, np.diff(g[order]) != 0])
+    starts = np.flatnonzero(np.concatenate(([True], np.diff(g[order]) != 0)))
     xs, ys = blocks[order, 0], blocks[order, 1]
     boxes = np.column_stack([2 * np.minimum.reduceat(ys, starts) - grow,
                              2 * np.maximum.reduceat(ys, starts) + 2 + grow,
@@ -611,36 +611,41 @@ def _triples(P: np.ndarray, p: dict) -> list:
     if not len(idx):
         return []
     pts = P[idx]  # (T, 3, 2)
+    T = len(idx)
     c = pts.mean(axis=1)
     q = pts - c[:, None, :]
     sxx = (q[..., 0] ** 2).sum(axis=1)
     syy = (q[..., 1] ** 2).sum(axis=1)
     sxy = (q[..., 0] * q[..., 1]).sum(axis=1)
     theta = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)  # the principal axis, cos >= 0
-    d = np.column_stack([np.cos(theta), np.sin(theta)])
+    d = np.empty((T, 2))  # (cos, sin); numpy's small-array helpers (column_stack,
+    d[:, 0] = np.cos(theta)  # take_along_axis, r_) cost more here than the arithmetic
+    d[:, 1] = np.sin(theta)
     ang = np.degrees(np.arctan2(d[:, 1], d[:, 0]))
     t = np.einsum("tkd,td->tk", q, d)
     order = np.argsort(t, axis=1)
-    ts = np.take_along_axis(t, order, axis=1)
+    rows = np.arange(T)[:, None]
+    ts = t[rows, order]  # each triple's points along its line, left to right
     L = ts[:, 2] - ts[:, 0]
     lo, hi = p["outer_px"]
     with np.errstate(invalid="ignore", divide="ignore"):
         frac = (ts[:, 1] - ts[:, 0]) / L
-    ps = np.take_along_axis(pts, order[:, :, None], axis=1)
+    ps = pts[rows, order]
     e = ps[:, 2] - ps[:, 0]
     dm = ps[:, 1] - ps[:, 0]
     with np.errstate(invalid="ignore", divide="ignore"):
         res_mid = np.abs(e[:, 0] * dm[:, 1] - e[:, 1] * dm[:, 0]) / np.hypot(e[:, 0], e[:, 1])
     mf = p["min_mid_fraction"]
-    ok = ((np.abs(ang) <= p["max_line_angle_deg"]) & (L >= lo) & (L <= hi)
-          & (frac > mf) & (frac < 1 - mf) & (res_mid <= p["line_tol"]))
-    nrm = np.column_stack([-d[:, 1], d[:, 0]])
-    res = np.abs(np.einsum("tkd,td->tk", q, nrm))
-    out = []
-    for k in np.flatnonzero(ok):
-        o = order[k]
-        out.append((float(res_mid[k]), tuple(int(idx[k, j]) for j in o), d[k], c[k], res[k, o]))
-    return out
+    ok = np.flatnonzero((np.abs(ang) <= p["max_line_angle_deg"]) & (L >= lo) & (L <= hi)
+                        & (frac > mf) & (frac < 1 - mf) & (res_mid <= p["line_tol"]))
+    if not len(ok):
+        return []
+    nrm = np.empty((T, 2))
+    nrm[:, 0] = -d[:, 1]
+    nrm[:, 1] = d[:, 0]
+    res = np.abs(np.einsum("tkd,td->tk", q, nrm))[rows, order]
+    ids = idx[rows, order][ok].tolist()
+    return [(float(res_mid[k]), tuple(i), d[k], c[k], res[k]) for k, i in zip(ok.tolist(), ids)]
 
 
 def _best_sets(lines: list, n: int, p: dict) -> list[tuple[float, tuple]]:
