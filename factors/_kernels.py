@@ -99,11 +99,25 @@ class compiled:
         return self._kernel(*args)
 
 
-def chain_args(R, t, time_of_row, n: int):
-    """A ``measure_chain``'s chain as its kernel reads it: R (nu, 3, 3), t (nu, 3) and
-    time_of_row (n,), C-contiguous float / intp; one pose (R (3, 3), t (3,)) for every row of
-    n as nu = 1."""
+def measure_chain(rows, R, t, time_of_row, n: int, inputs: tuple, residual_dim: int,
+                  param: str, param_dim: int, want_jacobian: bool):
+    """A factor's ``measure_chain`` by its compiled ``rows``: the chain R (nu, 3, 3), t (nu, 3)
+    with ``time_of_row`` (n,) (or one pose R (3, 3), t (3,) for every one of the n rows) made
+    C-contiguous float / intp, then ``rows(R, t, time_of_row, *inputs, want_jacobian, r,
+    J_left, J_param, valid)`` into new arrays. Returns r (n, residual_dim), J_left
+    (n, residual_dim, 6) or None, ``{param: (n, residual_dim, param_dim)}`` (empty without
+    Jacobians), valid (n,). J_left is the left perturbation of the chain, as
+    ``_geometry.left_jacobian`` gives it."""
     if np.ndim(R) == 2:
         R, t, time_of_row = np.asarray(R)[None], np.asarray(t)[None], np.zeros(n, np.intp)
-    return (np.ascontiguousarray(R, dtype=float), np.ascontiguousarray(t, dtype=float),
-            np.ascontiguousarray(time_of_row, dtype=np.intp))
+    chain = (np.ascontiguousarray(R, dtype=float), np.ascontiguousarray(t, dtype=float),
+             np.ascontiguousarray(time_of_row, dtype=np.intp))
+    r = np.empty((n, residual_dim))
+    valid = np.empty(n, bool)
+    m = n if want_jacobian else 0
+    J_left = np.empty((m, residual_dim, 6))
+    J_param = np.empty((m, residual_dim, param_dim))
+    rows(*chain, *inputs, bool(want_jacobian), r, J_left, J_param, valid)
+    if not want_jacobian:
+        return r, None, {}, valid
+    return r, J_left, {param: J_param}, valid

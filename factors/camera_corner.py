@@ -247,24 +247,14 @@ _rows = _kernels.compiled(_rows)
 
 def measure_chain(R: np.ndarray, t: np.ndarray, time_of_row: np.ndarray, data: dict,
                   params: dict, want_jacobian: bool = True):
-    """``measure`` of the board points ``data["p_board"]`` (n, 3) moved by the chain (R
-    (nu, 3, 3), t (nu, 3) per time, ``time_of_row`` (n,) indices; or one pose R (3, 3), t (3,)
-    for every row), compiled. Returns r (n, 2) px, J_left (n, 2, 6) (the left perturbation of
-    the chain, as ``_geometry.left_jacobian``) or None, ``{"intrinsics": (n, 2, 9)}`` (empty
-    without Jacobians), valid (n,)."""
+    """``measure`` of the board points ``data["p_board"]`` (n, 3) moved by the chain,
+    compiled: r (n, 2) px, the chain's left Jacobian, ``{"intrinsics": (n, 2, 9)}`` and valid,
+    as ``factors._kernels.measure_chain`` takes the chain and returns them."""
     p, uv = (np.ascontiguousarray(data[k], dtype=float) for k in ("p_board", "uv"))
-    n = len(uv)
     K = np.ascontiguousarray(params["intrinsics"], dtype=float).reshape(INTRINSICS_DIM)
-    r = np.empty((n, RESIDUAL_DIM))
-    valid = np.empty(n, bool)
-    rows = n if want_jacobian else 0
-    J_left = np.empty((rows, RESIDUAL_DIM, 6))
-    J_K = np.empty((rows, RESIDUAL_DIM, INTRINSICS_DIM))
-    _rows(*_kernels.chain_args(R, t, time_of_row, n), p, uv, K, bool(np.all(np.isfinite(K))),
-          bool(want_jacobian), r, J_left, J_K, valid)
-    if not want_jacobian:
-        return r, None, {}, valid
-    return r, J_left, {"intrinsics": J_K}, valid
+    return _kernels.measure_chain(_rows, R, t, time_of_row, len(uv),
+                                  (p, uv, K, bool(np.all(np.isfinite(K)))),
+                                  RESIDUAL_DIM, "intrinsics", INTRINSICS_DIM, want_jacobian)
 
 
 def project(R: np.ndarray, t: np.ndarray, p_board: np.ndarray, K: np.ndarray) -> np.ndarray:

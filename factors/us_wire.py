@@ -213,23 +213,14 @@ _rows = _kernels.compiled(_rows)
 
 def measure_chain(R: np.ndarray, t: np.ndarray, time_of_row: np.ndarray, data: dict,
                   params: dict, want_jacobian: bool = True):
-    """``measure`` of the wire points ``data["a"], data["b"]`` (n, 3) moved by the chain (R
-    (nu, 3, 3), t (nu, 3) per time, ``time_of_row`` (n,) indices; or one pose R (3, 3), t (3,)
-    for every row), compiled. Returns r (n, 2) px, J_left (n, 2, 6) (the left perturbation of
-    the chain, as ``_geometry.left_jacobian``) or None, ``{"spacing": (n, 2, 2)}`` (empty
-    without Jacobians), valid (n,)."""
+    """``measure`` of the wire points ``data["a"], data["b"]`` (n, 3) moved by the chain,
+    compiled: r (n, 2) px, the chain's left Jacobian, ``{"spacing": (n, 2, 2)}`` and valid, as
+    ``factors._kernels.measure_chain`` takes the chain and returns them."""
     a, b, uv = (np.ascontiguousarray(data[k], dtype=float) for k in ("a", "b", "uv"))
-    n = len(uv)
     usable, s_u, s_v = _geometry.usable_spacing(params["spacing"])
-    r = np.empty((n, RESIDUAL_DIM))
-    valid = np.empty(n, bool)
-    shape = (n, RESIDUAL_DIM, 6) if want_jacobian else (0, RESIDUAL_DIM, 6)
-    J_left, J_spacing = np.empty(shape), np.empty(shape[:2] + (2,))
-    _rows(*_kernels.chain_args(R, t, time_of_row, n), a, b, uv, float(s_u), float(s_v),
-          bool(usable), bool(want_jacobian), r, J_left, J_spacing, valid)
-    if not want_jacobian:
-        return r, None, {}, valid
-    return r, J_left, {"spacing": J_spacing}, valid
+    return _kernels.measure_chain(_rows, R, t, time_of_row, len(uv),
+                                  (a, b, uv, float(s_u), float(s_v), bool(usable)),
+                                  RESIDUAL_DIM, "spacing", 2, want_jacobian)
 
 
 # --- the numpy reference in terms of the pose ----------------------------------------------------
