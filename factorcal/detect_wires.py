@@ -815,7 +815,8 @@ def detect_frame(image: np.ndarray, n_patterns: int = 3, params: dict | None = N
     well, or no labelling agrees with the phantom.
     """
     p = _params(_orders_default(params, wires))
-    det = detect_frame_lines(image, n_patterns, params, _geometry(wires, p))
+    det = _detect_lines(image, n_patterns, p)
+    fit_labellings([det], _geometry(wires, p))
     if det.lines is None:
         return det
     cands = _candidates(p)
@@ -1224,7 +1225,7 @@ def detect_sequence(sequence, config=None, params: dict | None = None, *,
     use = _usable(seq)
     frames = np.flatnonzero(use)
     t0 = time.perf_counter()
-    dets = map_frames(lambda k: detect_frame_lines(seq.images[k], n_patterns, p, None),
+    dets = map_frames(lambda k: detect_frame_lines(seq.images[k], n_patterns, p),
                       frames, "detect", "frame", progress)
     fit_labellings(dets, geometry)  # all frames in one batch (not one call a frame)
     dt = time.perf_counter() - t0
@@ -1254,16 +1255,10 @@ def detect_sequence(sequence, config=None, params: dict | None = None, *,
     return rows, summary
 
 
-def detect_frame_lines(image, n_patterns: int, params: dict | None, geometry) -> FrameDetection:
-    """One frame's N lines and, with the phantom's ``geometry`` (:func:`wire_geometry`), their
-    labelling fits, unlabelled: :func:`label_sequence` labels the recording's frames together.
-    A recording's frames are detected with ``geometry`` None and fitted together by
-    :func:`fit_labellings`."""
-    p = _params(_orders_default(params, geometry))
-    det = _detect_lines(image, n_patterns, p)
-    if det.lines is not None and geometry is not None:
-        det.fits = labelling_fit(det.lines, geometry)
-    return det
+def detect_frame_lines(image, n_patterns: int, params: dict | None) -> FrameDetection:
+    """One frame's N lines, unlabelled: :func:`fit_labellings` then fits a recording's frames
+    against the phantom together, and :func:`label_sequence` labels them."""
+    return _detect_lines(image, n_patterns, _params(params))
 
 
 def write_observations(dataset_dir: str | os.PathLike, config=None, params: dict | None = None, *,

@@ -229,8 +229,7 @@ def detect_wires_observation(job: DetectionJob) -> dict:
                          Finding(f"{n_wires} wires"))
     geometry = wire_geometry(np.asarray(wires, dtype=float))
     frames = png_frames(job.images)
-    dets = map_frames(lambda f: detect_frame_lines(read_grey(f[1]), n_wires // 3, settings,
-                                                   None),
+    dets = map_frames(lambda f: detect_frame_lines(read_grey(f[1]), n_wires // 3, settings),
                       frames, "detect wires", "frame", job.progress)
     fit_labellings(dets, geometry)  # the frames' labelling fits in one batch
 
