@@ -198,6 +198,14 @@ def _plane_cut(wires, R, t, spacing):
     return np.array(pts)
 
 
+def _as_detected(px):
+    """Nine echoes (9, 2) as the detector gives a frame's lines: (3, 3, 2), the lines top to
+    bottom, each left to right."""
+    lines = np.asarray(px).reshape(3, 3, 2)
+    lines = lines[np.argsort(lines[:, :, 1].mean(axis=1))]
+    return np.array([ln[np.argsort(ln[:, 0])] for ln in lines])
+
+
 def test_labelling_fit_finds_the_labelling_of_an_asymmetric_phantom():
     """An image plane through fCal 2.0's wires (PLUS's config geometry): the true labelling
     fits exactly, its mirror and the reversed pattern order miss by many pixels; through seed
@@ -220,10 +228,7 @@ def test_labelling_fit_finds_the_labelling_of_an_asymmetric_phantom():
                 R = R @ np.diag([1.0, -1.0, -1.0])
                 t = centre + [0.0, y, 0.0] - R @ np.r_[320 * spacing[0], 240 * spacing[1], 0.0]
             px = _plane_cut(phantom, R, t, spacing)
-            # the frame's lines, top to bottom, each left to right, as the detector gives them
-            lines = px.reshape(3, 3, 2)
-            lines = lines[np.argsort(lines[:, :, 1].mean(axis=1))]
-            lines = np.array([ln[np.argsort(ln[:, 0])] for ln in lines])
+            lines = _as_detected(px)
             fits = labelling_fit(lines, wire_geometry(phantom))
             best = min(fits, key=fits.get)
             assert fits[best] < 1e-6
@@ -272,9 +277,7 @@ def test_labelling_fits_of_a_batch_are_each_frames_least_squares_fit():
         R = R0 @ Rotation.from_rotvec(rng.normal(size=3) * 0.1).as_matrix()
         t = (wires.reshape(-1, 3).mean(axis=0) + [0.0, rng.uniform(-8, 8), 0.0]
              - R @ np.r_[400 * spacing[0], 300 * spacing[1], 0.0])
-        lines = _plane_cut(wires, R, t, spacing).reshape(3, 3, 2) + rng.normal(0, 0.3, (3, 3, 2))
-        lines = lines[np.argsort(lines[:, :, 1].mean(axis=1))]
-        frames.append(np.array([ln[np.argsort(ln[:, 0])] for ln in lines]))
+        frames.append(_as_detected(_plane_cut(wires, R, t, spacing) + rng.normal(0, 0.3, (9, 2))))
     frames.insert(3, np.full((3, 3, 2), 100.0))
     batch = labelling_fits(np.stack(frames), wire_geometry(wires))
     assert batch.shape == (8, 4)
