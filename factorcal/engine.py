@@ -228,7 +228,14 @@ class Problem:
         self._stream_delta: dict | None = None
         self.stream_offset: np.ndarray | None = None
 
+    def compiled(self, residuals: int) -> bool:
+        """Whether a piece of this problem with this many residuals (a group, a block size's
+        noise blocks) takes its compiled kernel: the problem takes kernels at all
+        (``kernels``) and the piece is large enough (factors._kernels.use_for)."""
+        return self.kernels and _kernels.use_for(residuals)
+
     # --- variables ---------------------------------------------------------------------------
+
     def _add(self, name, kind, dim, ref):
         self.variables[name] = Variable(name, kind, dim, len(self.variables), ref)
 
@@ -773,14 +780,14 @@ class Problem:
                 Rr, tr = np.broadcast_to(R, (grp.n, 3, 3)), np.broadcast_to(t, (grp.n, 3))
             else:
                 Rr, tr = (R, t) if grp.per_time_rows == 1 else (R[grp.uidx], t[grp.uidx])
-            compiled = self.kernels and _kernels.use_for(grp.size)
+            compiled = self.compiled(grp.size)
             measure = pose_loop.measure_pose_compiled if compiled else pose_loop.measure_pose
             res, J_left, ok = measure(Rr, tr, want_jac)
         else:
             mod = REGISTRY[grp.kind]
             data = grp.data if moved is None else {**grp.data, **moved}
             if (hasattr(mod, "measure_chain") and not mod.POINT_PARAMETERS
-                    and self.kernels and _kernels.use_for(grp.size)):
+                    and self.compiled(grp.size)):
                 # the factor's compiled kernel: chain, residual and left Jacobian in one pass
                 params = {role: values[name] if known is None else known
                           for role, (name, known) in grp.data["parameters"].items()}

@@ -231,7 +231,7 @@ class NoiseModel:
 
         out = {}
         for d, idx in self.blocks.items():
-            compiled = self.p.kernels and _kernels.use_for(idx.size)
+            compiled = self.p.compiled(idx.size)
             out[d] = np.concatenate(map_ordered(
                 lambda c, idx=idx, compiled=compiled: inverse(self._block_cov(Jd, idx[c]),
                                                               compiled),
